@@ -1,0 +1,47 @@
+"""Named model configurations (``models/NAME.toml``).
+
+A configuration is a TOML file with one table per stage: ``[grid]``, ``[priors]``, ``[fit]``,
+``[rollout]``, ``[lstm]``. Each stage module owns the defaults of its own table; this module only
+reads the file and merges the user's values over those defaults, refusing unknown keys.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import tomllib
+from pathlib import Path
+from typing import Any, TypeVar
+
+from .errors import InputError
+
+T = TypeVar("T")
+
+
+def load(path: str | Path | None) -> dict[str, dict[str, Any]]:
+    """Read a model TOML into ``{section: {key: value}}``; ``None`` gives ``{}``."""
+    if path is None:
+        return {}
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(str(path), "model configuration not found")
+    try:
+        with path.open("rb") as fh:
+            data = tomllib.load(fh)
+    except tomllib.TOMLDecodeError as err:
+        raise InputError(str(path), f"not valid TOML ({err})") from None
+    for name, section in data.items():
+        if name == "name" or name == "description":
+            continue
+        if not isinstance(section, dict):
+            raise InputError(str(path), f"top-level key {name!r} must be a table like [{name}]")
+    return data
+
+
+def section(config: dict[str, dict[str, Any]], name: str, defaults: T, path: str = "<model>") -> T:
+    """Return the dataclass ``defaults`` with the values of table ``[name]`` put over it."""
+    values = config.get(name, {})
+    known = {f.name for f in dataclasses.fields(defaults)}
+    unknown = sorted(set(values) - known)
+    if unknown:
+        raise InputError(path, f"[{name}] has unknown key(s) {', '.join(unknown)}; known: {', '.join(sorted(known))}")
+    return dataclasses.replace(defaults, **values)
