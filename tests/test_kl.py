@@ -1,0 +1,101 @@
+"""KL divergence between maps: closed-form case, KL(p‖p) = 0, seam invariance, coverage marks."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from bayes_cliff import kl
+from bayes_cliff.cliffmap import CliffMap
+
+
+def _single(centres, means, covs):
+    """Map with one component per location."""
+    n = len(centres)
+    return CliffMap(
+        centres=jnp.asarray(centres, jnp.float32),
+        weights=jnp.ones((n, 1), jnp.float32),
+        means=jnp.asarray(means, jnp.float32)[:, None, :],
+        covs=jnp.asarray(covs, jnp.float32)[:, None],
+        mask=jnp.ones((n, 1), bool),
+        observation_ratio=jnp.ones(n, jnp.float32),
+        motion_ratio=jnp.ones(n, jnp.float32),
+        counts=jnp.full(n, 10, jnp.int32),
+    )
+
+
+def _gauss_kl(m1, s1, m2, s2):
+    s2i = np.linalg.inv(s2)
+    d = np.asarray(m2) - np.asarray(m1)
+    return 0.5 * (np.trace(s2i @ s1) + d @ s2i @ d - 2 + np.log(np.linalg.det(s2) / np.linalg.det(s1)))
+
+
+S1 = np.array([[0.04, 0.01], [0.01, 0.03]])
+S2 = np.array([[0.09, -0.02], [-0.02, 0.05]])
+
+
+def test_matches_closed_form_for_single_gaussians_without_wrap_mass():
+    # σθ ≤ 0.3 rad around θ = 2 and 2.3: the wrapped tails beyond ±π carry < 1e-20 of the mass
+    p = _single([[0, 0], [1, 0]], [[2.0, 1.2], [2.0, 1.2]], [S1, S1])
+    q = _single([[0, 0], [1, 0]], [[2.3, 1.0], [2.0, 1.2]], [S2, S1])
+    ds = kl.kl_divergence(p, q, jax.random.key(0), n_samples=20000)
+    exact = _gauss_kl([2.0, 1.2], S1, [2.3, 1.0], S2)
+    est, se = float(ds.kl_pq[0]), float(ds.kl_pq_se[0])
+    assert abs(est - exact) < 4 * se + 1e-3, (est, exact, se)
+    exact_qp = _gauss_kl([2.3, 1.0], S2, [2.0, 1.2], S1)
+    assert abs(float(ds.kl_qp[0]) - exact_qp) < 4 * float(ds.kl_qp_se[0]) + 1e-3
+    assert float(ds.kl_pq[1]) == 0.0  # identical cell
+    np.testing.assert_allclose(float(ds.kl_sym[0]), float(ds.kl_pq[0] + ds.kl_qp[0]))
+
+
+def test_kl_of_a_map_with_itself_is_zero_and_nonnegative_otherwise():
+    p = _single([[0, 0], [1, 0], [2, 0]], [[0.1, 1.0], [3.0, 1.3], [6.2, 0.8]], [S1, S2, S1])
+    ds = kl.kl_divergence(p, p, jax.random.key(1), n_samples=500)
+    assert np.all(ds.kl_pq.values == 0.0) and np.all(ds.kl_sym.values == 0.0)
+    q = dataclasses.replace(p, means=p.means.at[:, 0, 1].add(0.2))
+    ds = kl.kl_divergence(p, q, jax.random.key(1), n_samples=4000)
+    assert np.all(ds.kl_pq.values > -3 * ds.kl_pq_se.values)
+
+
+def test_rotating_both_maps_onto_the_seam_leaves_kl_unchanged():
+    p = _single([[0, 0]], [[3.0, 1.2]], [S2])
+    q = _single([[0, 0]], [[3.5, 1.1]], [S1])
+
+    def rot(m, a):
+        return dataclasses.replace(m, means=m.means.at[..., 0].set(jnp.mod(m.means[..., 0] + a, 2 * np.pi)))
+
+    base = kl.kl_divergence(p, q, jax.random.key(2), n_samples=20000)
+    seam = kl.kl_divergence(rot(p, np.pi - 0.1), rot(q, np.pi - 0.1), jax.random.key(3), n_samples=20000)
+    se = float(np.hypot(base.kl_pq_se[0], seam.kl_pq_se[0]))
+    assert abs(float(base.kl_pq[0]) - float(seam.kl_pq[0])) < 4 * se
+
+
+def test_cells_covered_by_one_map_are_marked_not_dropped():
+    p = _single([[0, 0], [1, 0]], [[1.0, 1.0], [1.0, 1.0]], [S1, S1])
+    q = _single([[1, 0], [5, 5]], [[1.0, 1.0], [1.0, 1.0]], [S1, S1])
+    ds = kl.kl_divergence(p, q, jax.random.key(0), n_samples=100)
+    cov = dict(zip(zip(ds.x.values, ds.y.values, strict=True), ds.coverage.values, strict=True))
+    assert cov == {(1.0, 0.0): "both", (0.0, 0.0): "p_only", (5.0, 5.0): "q_only"}
+    assert np.isnan(ds.kl_pq.values[ds.coverage.values != "both"]).all()
+    assert ds.attrs["cells_both"] == 1
+
+
+def test_heatmap_draws(tmp_path):
+    import matplotlib.pyplot as plt
+
+    p = _single([[0, 0], [1, 0]], [[1.0, 1.0], [2.0, 1.0]], [S1, S1])
+    q = _single([[0, 0], [3, 0]], [[1.2, 1.0], [2.0, 1.0]], [S2, S1])
+    ax = kl.heatmap(kl.kl_divergence(p, q, jax.random.key(0), n_samples=100))
+    ax.figure.savefig(tmp_path / "kl.png")
+    plt.close(ax.figure)
+    assert (tmp_path / "kl.png").stat().st_size > 1000
+
+
+def test_too_few_samples_rejected():
+    p = _single([[0, 0]], [[1.0, 1.0]], [S1])
+    with pytest.raises(ValueError):
+        kl.kl_divergence(p, p, jax.random.key(0), n_samples=1)
