@@ -112,12 +112,8 @@ class CliffMap:
         """log p(θ, ρ | location) [log of 1/(rad·m/s)] for arrays of equal shape; point maps only."""
         if self.n_draws is not None:
             raise ValueError("log_prob() needs a point map; use posterior_mean() or draw(i)")
-        idx = jnp.asarray(location_index)
-        sub = dataclasses.replace(
-            self, weights=self.weights[idx], means=self.means[idx], covs=self.covs[idx], mask=self.mask[idx]
-        )
-        value = jnp.stack([jnp.mod(jnp.asarray(theta, jnp.float32), TWO_PI), jnp.asarray(rho, jnp.float32)], -1)
-        return sub.mixture().log_prob(value)
+        return _log_prob_at(self.weights, self.means, self.covs, self.mask, jnp.asarray(theta, jnp.float32),
+                            jnp.asarray(rho, jnp.float32), jnp.asarray(location_index))
 
     def sample(self, location_index, key: jax.Array, sample_shape: tuple[int, ...] = ()):
         """Draw (θ, ρ) at the given location(s); returns (..., 2) with θ wrapped to [0, 2π)."""
@@ -252,6 +248,14 @@ class CliffMap:
             "observation_ratio": np.asarray(cmap.observation_ratio, np.float64)[loc],
         }
         return pd.DataFrame(data, columns=list(TABLE_COLUMNS))
+
+
+@jax.jit
+def _log_prob_at(weights, means, covs, mask, theta, rho, idx):
+    from .distributions import swgmm
+
+    value = jnp.stack([jnp.mod(theta, TWO_PI), rho], -1)
+    return swgmm(weights[idx], means[idx], covs[idx], mask[idx]).log_prob(value)
 
 
 jax.tree_util.register_dataclass(
