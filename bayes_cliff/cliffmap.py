@@ -28,7 +28,9 @@ from .errors import DataWarning, InputError
 TWO_PI = 2.0 * np.pi
 
 #: column names of the 11-column reference table, in file order
-TABLE_COLUMNS = ("x", "y", "theta", "rho", "c_tt", "c_tr", "c_rt", "c_rr", "weight", "motion_ratio", "observation_ratio")
+TABLE_COLUMNS = (
+    "x", "y", "theta", "rho", "c_tt", "c_tr", "c_rt", "c_rr", "weight", "motion_ratio", "observation_ratio",
+)
 
 #: smallest eigenvalue a covariance may have after repair / fitting (rad², (m/s)²)
 COV_FLOOR = 1e-6
@@ -194,7 +196,8 @@ class CliffMap:
         zero = total[:, 0] <= 0
         if zero.any():
             warnings.warn(
-                f"{source}: {int(zero.sum())} location(s) with weights summing to 0 got equal weights", DataWarning
+                f"{source}: {int(zero.sum())} location(s) with weights summing to 0 got equal weights", DataWarning,
+                stacklevel=2,
             )
             weights[zero] = mask[zero] / mask[zero].sum(1, keepdims=True)
             total = weights.sum(1, keepdims=True)
@@ -206,6 +209,7 @@ class CliffMap:
                 f"{source}: {n_repaired} covariance matrix(es) were not positive definite; "
                 f"replaced by the nearest positive-definite matrix (eigenvalues floored at {COV_FLOOR:g})",
                 DataWarning,
+                stacklevel=2,
             )
 
         first = np.zeros(n_loc, dtype=np.int64)

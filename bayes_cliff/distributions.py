@@ -14,6 +14,8 @@ from numpyro.distributions.util import lazy_property, promote_shapes, validate_s
 
 TWO_PI = 2.0 * np.pi
 _LOG_2PI = float(np.log(TWO_PI))
+#: logit of a masked mixture slot: weight exp(-1e30) = 0, but finite (passes NumPyro's validation, no NaN)
+MASKED_LOGIT = -1e30
 
 
 def wrap_angle(x):
@@ -119,7 +121,7 @@ def swgmm(weights, means, covs, mask=None, windings: int = 1) -> MixtureSameFami
     :param weights: (..., K) mixture weights (renormalised over the valid slots).
     :param means: (..., K, 2) component means (θ [rad], ρ [m/s]).
     :param covs: (..., K, 2, 2) component covariances, positive definite on valid slots.
-    :param mask: (..., K) bool, valid slots; masked slots get weight 0 (logit -inf) and a dummy identity
+    :param mask: (..., K) bool, valid slots; masked slots get weight 0 (logit :data:`MASKED_LOGIT`) and a dummy identity
         covariance, so they never produce NaN. A row with no valid slot falls back to equal weights over its
         (dummy-safe) slots rather than NaN.
     """
@@ -131,7 +133,7 @@ def swgmm(weights, means, covs, mask=None, windings: int = 1) -> MixtureSameFami
     mask = jnp.broadcast_to(jnp.asarray(mask, bool), weights.shape)
     valid = mask & (weights > 0)
     any_valid = valid.any(-1, keepdims=True)
-    logits = jnp.where(valid, jnp.log(jnp.where(valid, weights, 1.0)), -jnp.inf)
+    logits = jnp.where(valid, jnp.log(jnp.where(valid, weights, 1.0)), MASKED_LOGIT)
     logits = jnp.where(any_valid, logits, 0.0)
     eye = jnp.eye(2, dtype=covs.dtype)
     covs = jnp.where(mask[..., None, None], covs, eye)

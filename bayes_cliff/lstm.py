@@ -17,8 +17,9 @@ Data
     points at the prediction rate.
 
 Loss
-    Mean squared position error over the whole horizon, positions = cumulative sum of the de-normalised
-    displacements, in units of the displacement standard deviation (the quantity ADE/FDE measure).
+    Mean squared error of the normalised per-step displacements over the whole horizon, with the model fed its own
+    predictions. (Tried on ATC, 100 and 1,000 tracks: the squared *position* error over the horizon gave a worse
+    ADE at every horizon, 10 to 60 s; see the benchmark.)
 
 Budget rule (the same code and rule for 100 and for 1,000 tracks, nothing tuned per size)
     A fixed budget of ``max_steps`` Adam steps of ``batch_size`` windows drawn uniformly (with replacement)
@@ -33,12 +34,14 @@ Everything random takes a ``jax.random`` key; the same key gives the same weight
 from __future__ import annotations
 
 import dataclasses
+import functools
 import io
 import json
 import math
 import os
 import warnings
 import zipfile
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -78,12 +81,12 @@ class LSTMSettings:
     learning_rate: float = 0.003  # paper (Adam)
     batch_size: int = 64  # windows per step
     max_steps: int = 1500  # fixed step budget, the same for every training-set size
-    eval_every: int = 50  # steps between validation checks
-    patience: int = 6  # validation checks without improvement before stopping
+    eval_every: int = 100  # steps between validation checks
+    patience: int = 5  # validation checks without improvement before stopping
     val_fraction: float = 0.1  # share of tracks held out for validation (at least 1)
     window_stride: int = 1  # [points] between training anchors on one track
     clip_norm: float = 1.0  # global gradient-norm clip
-    max_val_windows: int = 2048  # validation windows used (a fixed random subset when more)
+    max_val_windows: int = 1024  # validation windows used (a fixed random subset when more)
 
     @property
     def horizon_steps(self) -> int:
@@ -96,14 +99,17 @@ class LSTMSettings:
             raise SettingsError(f"lstm: dt must be > 0 s, got {self.dt}")
         if not (self.horizon > 0 and math.isfinite(self.horizon)) or self.horizon_steps < 1:
             raise SettingsError(f"lstm: horizon must be at least one step dt={self.dt} s, got {self.horizon}")
-        for name in ("observe", "hidden_size", "batch_size", "max_steps", "eval_every", "patience", "window_stride"):
+        ints = ("observe", "hidden_size", "batch_size", "max_steps", "eval_every", "patience", "window_stride")
+        for name in (*ints, "max_val_windows"):
             value = getattr(self, name)
             if not isinstance(value, int) or isinstance(value, bool) or value < 1:
                 raise SettingsError(f"lstm: {name} must be a positive integer, got {value!r}")
         if not 0 < self.val_fraction < 1:
             raise SettingsError(f"lstm: val_fraction must be in (0, 1), got {self.val_fraction}")
-        if not self.learning_rate > 0:
-            raise SettingsError(f"lstm: learning_rate must be > 0, got {self.learning_rate}")
+        for name in ("learning_rate", "clip_norm"):
+            value = getattr(self, name)
+            if not (isinstance(value, int | float) and math.isfinite(value) and value > 0):
+                raise SettingsError(f"lstm: {name} must be a number > 0, got {value!r}")
         if self.min_duration < 0:
             raise SettingsError(f"lstm: min_duration must be >= 0 s, got {self.min_duration}")
         return self
@@ -159,37 +165,53 @@ class LSTM(eqx.Module):
         return out
 
 
-def rollout(model: LSTM, norm: Normaliser, inputs: jax.Array, n_steps: int) -> jax.Array:
-    """Batch of observed displacements (B, O, 2) [m per dt] -> future positions rel. to the anchor (B, n, 2) [m]."""
+def displacements(model: LSTM, norm: Normaliser, inputs: jax.Array, n_steps: int) -> jax.Array:
+    """Batch of observed displacements (B, O, 2) [m per dt] -> normalised predicted displacements (B, n_steps, 2)."""
     z = (inputs - norm.mean) / norm.std
-    out = jax.vmap(lambda seq: model(seq, n_steps))(z)
-    return jnp.cumsum(out * norm.std + norm.mean, axis=1)
+    return jax.vmap(lambda seq: model(seq, n_steps))(z)
 
 
-def rollout_loop(model: LSTM, norm: Normaliser, inputs: jax.Array, n_steps: int) -> jax.Array:
-    """Reference for :func:`rollout`: a plain Python loop over time steps calling the cell (for benchmarks/tests)."""
+def displacements_loop(model: LSTM, norm: Normaliser, inputs: jax.Array, n_steps: int) -> jax.Array:
+    """Reference for :func:`displacements`: a plain Python loop over time steps calling the cell (benchmarks)."""
     z = (inputs - norm.mean) / norm.std
-    batch = z.shape[0]
-    h = jnp.zeros((batch, model.hidden_size), z.dtype)
+    h = jnp.zeros((z.shape[0], model.hidden_size), z.dtype)
     state = (h, h)
-    cell = jax.vmap(model.cell)
+    cell, head = jax.vmap(model.cell), jax.vmap(model.head)
     for j in range(z.shape[1]):
         state = cell(z[:, j], state)
     outs = []
     for _ in range(n_steps):
-        d = jax.vmap(model.head)(state[0])
+        d = head(state[0])
         outs.append(d)
         state = cell(d, state)
-    out = jnp.stack(outs, axis=1)
-    return jnp.cumsum(out * norm.std + norm.mean, axis=1)
+    return jnp.stack(outs, axis=1)
+
+
+def rollout(model: LSTM, norm: Normaliser, inputs: jax.Array, n_steps: int) -> jax.Array:
+    """Batch of observed displacements (B, O, 2) [m per dt] -> future positions rel. to the anchor (B, n, 2) [m]."""
+    return jnp.cumsum(displacements(model, norm, inputs, n_steps) * norm.std + norm.mean, axis=1)
+
+
+def rollout_loop(model: LSTM, norm: Normaliser, inputs: jax.Array, n_steps: int) -> jax.Array:
+    """:func:`rollout` through :func:`displacements_loop`."""
+    return jnp.cumsum(displacements_loop(model, norm, inputs, n_steps) * norm.std + norm.mean, axis=1)
+
+
+def window_losses(model: LSTM, norm: Normaliser, inputs: jax.Array, targets: jax.Array, *, loop: bool = False):
+    """(B,) squared error of the normalised displacements, summed over x, y and averaged over the horizon.
+
+    ``targets`` are future positions relative to the anchor (B, H, 2) [m]; the model runs autoregressively on its
+    own predictions, so errors compound over the horizon in training as they do in prediction.
+    """
+    fn = displacements_loop if loop else displacements
+    pred = fn(model, norm, inputs, targets.shape[1])
+    steps = jnp.diff(targets, axis=1, prepend=jnp.zeros_like(targets[:, :1]))
+    return jnp.mean(jnp.sum((pred - (steps - norm.mean) / norm.std) ** 2, axis=-1), axis=-1)
 
 
 def loss_fn(model: LSTM, norm: Normaliser, inputs: jax.Array, targets: jax.Array, *, loop: bool = False) -> jax.Array:
-    """Mean squared position error over the horizon, in units of the mean displacement std (dimensionless)."""
-    fn = rollout_loop if loop else rollout
-    pred = fn(model, norm, inputs, targets.shape[1])
-    scale = jnp.mean(norm.std)
-    return jnp.mean(jnp.sum((pred - targets) ** 2, axis=-1)) / scale**2
+    """Training loss: mean of :func:`window_losses` over the batch (dimensionless)."""
+    return jnp.mean(window_losses(model, norm, inputs, targets, loop=loop))
 
 
 def make_optimizer(settings: LSTMSettings) -> optax.GradientTransformation:
@@ -198,14 +220,16 @@ def make_optimizer(settings: LSTMSettings) -> optax.GradientTransformation:
 
 
 def make_train_step(optimizer: optax.GradientTransformation, batch_size: int, *, jit: bool = True, loop: bool = False):
-    """A step ``(model, opt_state, norm, inputs, targets, key) -> (model, opt_state, loss)``.
+    """A step ``(model, opt_state, norm, inputs, targets, n, key) -> (model, opt_state, loss)``.
 
-    The batch (``batch_size`` windows, uniform with replacement) is drawn inside the step from the full window
-    arrays with ``key``. ``jit=False, loop=True`` is the plain Python-loop reference for benchmarks.
+    The batch (``batch_size`` windows, uniform with replacement among the first ``n``; rows past ``n`` are padding)
+    is drawn inside the step from the full window arrays with ``key``. ``jit=False, loop=True`` is the plain
+    Python-loop reference for benchmarks. (:func:`fit_arrays` uses :func:`cached_train_step` and pads the windows
+    to a power of two, so repeated trainings compile once per size bucket.)
     """
 
-    def step(model, opt_state, norm, inputs, targets, key):
-        idx = jax.random.randint(key, (batch_size,), 0, inputs.shape[0])
+    def step(model, opt_state, norm, inputs, targets, n, key):
+        idx = jax.random.randint(key, (batch_size,), 0, n)
         loss, grads = eqx.filter_value_and_grad(loss_fn)(model, norm, inputs[idx], targets[idx], loop=loop)
         updates, opt_state = optimizer.update(grads, opt_state, eqx.filter(model, eqx.is_array))
         return eqx.apply_updates(model, updates), opt_state, loss
@@ -213,12 +237,29 @@ def make_train_step(optimizer: optax.GradientTransformation, batch_size: int, *,
     return eqx.filter_jit(step) if jit else step
 
 
+@functools.lru_cache(maxsize=16)
+def cached_train_step(learning_rate: float, clip_norm: float, batch_size: int):
+    """(optimizer, jitted step) for these settings, built once per process."""
+    optimizer = make_optimizer(LSTMSettings(learning_rate=learning_rate, clip_norm=clip_norm))
+    return optimizer, make_train_step(optimizer, batch_size)
+
+
 @eqx.filter_jit
-def _val_loss(model, norm, inputs, targets):
-    return loss_fn(model, norm, inputs, targets)
+def _val_loss(model, norm, inputs, targets, n):
+    """Mean window loss over the first ``n`` rows (the rest is padding)."""
+    valid = jnp.arange(inputs.shape[0]) < n
+    return jnp.sum(jnp.where(valid, window_losses(model, norm, inputs, targets), 0.0)) / n
 
 
-_predict_jit = eqx.filter_jit(rollout)
+def _pad_rows(a: np.ndarray) -> np.ndarray:
+    """Zero rows appended up to the next power of two (at least 256): one compiled shape per size bucket."""
+    size = max(256, 1 << max(a.shape[0] - 1, 0).bit_length())
+    return np.concatenate([a, np.zeros((size - a.shape[0], *a.shape[1:]), a.dtype)])
+
+
+#: :func:`rollout` compiled (``n_steps`` static); prediction calls it on chunks of :data:`PREDICT_CHUNK` people
+rollout_jit = eqx.filter_jit(rollout)
+_init_model = eqx.filter_jit(lambda hidden_size, key: LSTM(hidden_size, key=key))  # one compilation, not one per op
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -249,18 +290,18 @@ def track_windows(
     return inputs, targets
 
 
-def windows_from_padded(
-    t: np.ndarray, xy: np.ndarray, lengths: np.ndarray, *, observe: int, n_steps: int, dt: float, stride: int = 1
+def windows(
+    tracks: Sequence[tuple[np.ndarray, np.ndarray]], *, observe: int, n_steps: int, dt: float, stride: int = 1
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """All training windows with a complete future: padded ``t`` (P, T), ``xy`` (P, T, 2), ``lengths`` (P,).
+    """All training windows with a complete future from tracks ``[(t (T,) [s], xy (T, 2) [m]), ...]``.
 
-    Anchors are ``observe + s`` for s = 0, stride, ...; a window is kept if ``t_a + n_steps dt`` is within the
-    track (1 ms slack). Returns inputs (N, observe, 2), targets (N, n_steps, 2) float32 and the track index (N,).
+    Anchors are ``observe + s`` for s = 0, stride, ... (a stride longer than every track keeps only the first
+    window, the one prediction uses); a window is kept if ``t_a + n_steps dt`` is within the track (1 ms slack).
+    Returns inputs (N, observe, 2), targets (N, n_steps, 2) float32 and the index of each window's track (N,).
     """
     ins, outs, group = [], [], []
-    for p in range(t.shape[0]):
-        n = int(lengths[p])
-        tp, xyp = t[p, :n], xy[p, :n]
+    for p, (tp, xyp) in enumerate(tracks):
+        n = tp.shape[0]
         if n <= observe:
             continue
         anchors = np.arange(observe, n, stride)
@@ -280,13 +321,14 @@ def windows_from_padded(
     )
 
 
-def complete_mask(t: np.ndarray, lengths: np.ndarray, *, observe: int, n_steps: int, dt: float) -> np.ndarray:
-    """(P,) bool: tracks with at least one complete window (``t_last - t_observe >= n_steps dt``, 1 ms slack)."""
-    ok = lengths > observe
-    idx = np.clip(np.minimum(observe, lengths - 1), 0, None)
-    rows = np.arange(t.shape[0])
-    span = t[rows, np.maximum(lengths - 1, 0)] - t[rows, idx]
-    return ok & (span + 1e-3 >= n_steps * dt)
+def is_complete(t: np.ndarray, *, observe: int, n_steps: int, dt: float) -> bool:
+    """Whether a track with times ``t`` [s] has a complete window: ``t_last - t_observe >= n_steps dt`` (1 ms)."""
+    return t.shape[0] > observe and t[-1] - t[observe] + 1e-3 >= n_steps * dt
+
+
+def padded_to_tracks(t: np.ndarray, xy: np.ndarray, lengths: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Padded arrays (P, T), (P, T, 2), (P,) -> ``[(t, xy), ...]`` without the padding."""
+    return [(t[p, : int(n)], xy[p, : int(n)]) for p, n in enumerate(lengths)]
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -323,33 +365,37 @@ def fit_arrays(
     settings.check()
     tracks = np.unique(groups)
     if tracks.size < 2:
-        raise SettingsError(f"lstm: {tracks.size} track(s) with a complete window; need at least 2 (train + validation)")
-    k_split, k_init, k_train, k_val = jax.random.split(key, 4)
-    order = np.asarray(jax.random.permutation(k_split, tracks.size))
+        raise SettingsError(
+            f"lstm: {tracks.size} track(s) with a complete window; need at least 2 (train + validation)"
+        )
+    k_split, k_init, k_train = jax.random.split(key, 3)
+    rng = np.random.default_rng(np.asarray(jax.random.key_data(k_split)).tolist())  # host-side, from the key
+    order = rng.permutation(tracks.size)
     n_val = min(max(1, round(settings.val_fraction * tracks.size)), tracks.size - 1)
     val_tracks = tracks[order[:n_val]]
     is_val = np.isin(groups, val_tracks)
     tr_in, tr_out = inputs[~is_val], targets[~is_val]
     va_in, va_out = inputs[is_val], targets[is_val]
     if va_in.shape[0] > settings.max_val_windows:
-        pick = np.sort(np.asarray(jax.random.choice(k_val, va_in.shape[0], (settings.max_val_windows,), replace=False)))
+        pick = np.sort(rng.choice(va_in.shape[0], settings.max_val_windows, replace=False))
         va_in, va_out = va_in[pick], va_out[pick]
 
     norm = Normaliser.fit(tr_in, tr_out)
-    model = LSTM(settings.hidden_size, key=k_init)
-    optimizer = make_optimizer(settings)
+    model = _init_model(settings.hidden_size, k_init)
+    optimizer, step = cached_train_step(settings.learning_rate, settings.clip_norm, settings.batch_size)
     opt_state = optimizer.init(eqx.filter(model, eqx.is_array))
-    step = make_train_step(optimizer, settings.batch_size)
-    tr_in, tr_out = jnp.asarray(tr_in), jnp.asarray(tr_out)
-    va_in, va_out = jnp.asarray(va_in), jnp.asarray(va_out)
+    n_tr, n_va = jnp.int32(tr_in.shape[0]), jnp.int32(va_in.shape[0])
+    tr_in, tr_out = jnp.asarray(_pad_rows(tr_in)), jnp.asarray(_pad_rows(tr_out))
+    va_in, va_out = jnp.asarray(_pad_rows(va_in)), jnp.asarray(_pad_rows(va_out))
 
     best_loss, best_model, best_step, stale = math.inf, model, 0, 0
     history: list[tuple[int, float, float]] = []
     steps_done = 0
     bar = tqdm(total=settings.max_steps, desc="train-lstm", unit="step", disable=not progress, leave=False)
+    history.append((0, math.nan, float(_val_loss(model, norm, va_in, va_out, n_va))))  # before training
     try:
         for i in range(settings.max_steps):
-            model, opt_state, loss = step(model, opt_state, norm, tr_in, tr_out, jax.random.fold_in(k_train, i))
+            model, opt_state, loss = step(model, opt_state, norm, tr_in, tr_out, n_tr, jax.random.fold_in(k_train, i))
             loss = float(loss)
             steps_done = i + 1
             bar.update(1)
@@ -359,7 +405,7 @@ def fit_arrays(
                     " stopped, nothing saved: check the input for bad values or lower learning_rate"
                 )
             if steps_done % settings.eval_every == 0 or steps_done == settings.max_steps:
-                val = float(_val_loss(model, norm, va_in, va_out))
+                val = float(_val_loss(model, norm, va_in, va_out, n_va))
                 history.append((steps_done, loss, val))
                 bar.set_postfix(loss=f"{loss:.3g}", val=f"{val:.3g}")
                 if not math.isfinite(val):
@@ -377,8 +423,8 @@ def fit_arrays(
         "best_step": best_step,
         "best_val_loss": best_loss,
         "stopped_early": steps_done < settings.max_steps,
-        "train_windows": int(tr_in.shape[0]),
-        "val_windows": int(va_in.shape[0]),
+        "train_windows": int(n_tr),
+        "val_windows": int(n_va),
         "train_tracks": int(tracks.size - n_val),
         "val_tracks": int(n_val),
         "history": history,
@@ -394,15 +440,23 @@ def _at_rate(trajectories: Trajectories, dt: float) -> Trajectories:
     """Resample to 1/dt when the data's median rate differs from it by more than :data:`RATE_TOLERANCE`."""
     hz = float(trajectories.hz)
     if abs(hz * dt - 1.0) > RATE_TOLERANCE:
-        warnings.warn(f"resampled {len(trajectories)} tracks from {hz:.3g} Hz to the prediction rate {1 / dt:.3g} Hz",
-                      DataWarning, stacklevel=3)
+        warnings.warn(
+            f"resampled {len(trajectories)} tracks from {hz:.3g} Hz to the prediction rate {1 / dt:.3g} Hz",
+            DataWarning,
+            stacklevel=3,
+        )
         return trajectories.resample(1.0 / dt)
     return trajectories
 
 
-def _arrays(trajectories: Trajectories) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    values, lengths = trajectories.padded(columns=("t", "x", "y"))
-    return values[..., 0], values[..., 1:3], np.asarray(lengths)
+def tracks_of(trajectories: Trajectories) -> list[tuple[np.ndarray, np.ndarray]]:
+    """``[(t (T,) [s], xy (T, 2) [m]), ...]`` per person, in person_id order (views, no padding)."""
+    f = trajectories.frame
+    t = f["t"].to_numpy(np.float64)
+    xy = f[["x", "y"]].to_numpy(np.float64)
+    lengths = trajectories.lengths.to_numpy()
+    starts = np.r_[0, np.cumsum(lengths)[:-1]]
+    return [(t[a : a + n], xy[a : a + n]) for a, n in zip(starts, lengths, strict=True)]
 
 
 def training_candidates(trajectories: Trajectories, settings: LSTMSettings) -> Trajectories:
@@ -412,12 +466,11 @@ def training_candidates(trajectories: Trajectories, settings: LSTMSettings) -> T
     """
     settings.check()
     tr = _at_rate(trajectories, settings.dt)
-    if settings.min_duration > 0:
-        tr = tr.min_duration(settings.min_duration)
+    n_steps, dt = settings.horizon_steps, settings.dt
+    tr = tr.min_duration(max(settings.min_duration, n_steps * dt - 1e-3))  # necessary for a complete window
     if len(tr) == 0:
         return tr
-    t, _, lengths = _arrays(tr)
-    ok = complete_mask(t, lengths, observe=settings.observe, n_steps=settings.horizon_steps, dt=settings.dt)
+    ok = np.array([is_complete(t, observe=settings.observe, n_steps=n_steps, dt=dt) for t, _ in tracks_of(tr)])
     return tr.select(tr.person_ids[ok])
 
 
@@ -436,6 +489,8 @@ def train(
     Raises :class:`SettingsError` when too few tracks are long enough.
     """
     settings = (settings or LSTMSettings()).check()
+    if tracks is not None and tracks < 2:
+        raise SettingsError(f"lstm: --tracks must be at least 2 (train + validation), got {tracks}")
     cand = training_candidates(trajectories, settings)
     need_s = settings.observe * settings.dt + settings.horizon
     need = max(2, tracks or 0)
@@ -446,12 +501,12 @@ def train(
             f" at dt {settings.dt:g} s); need {need}"
         )
     if tracks is not None:
-        if tracks < 2:
-            raise SettingsError(f"lstm: --tracks must be at least 2 (train + validation), got {tracks}")
         cand = cand.subset(tracks, key)
-    t, xy, lengths = _arrays(cand)
-    inputs, targets, groups = windows_from_padded(
-        t, xy, lengths, observe=settings.observe, n_steps=settings.horizon_steps, dt=settings.dt,
+    inputs, targets, groups = windows(
+        tracks_of(cand),
+        observe=settings.observe,
+        n_steps=settings.horizon_steps,
+        dt=settings.dt,
         stride=settings.window_stride,
     )
     trained = fit_arrays(inputs, targets, groups, settings, key=jax.random.fold_in(key, 1), progress=progress)
@@ -463,10 +518,13 @@ def train(
 # file format: one .npz with a JSON header and the equinox-serialised leaves
 
 
+def _all_finite(leaves) -> bool:
+    return all(bool(np.isfinite(np.asarray(leaf)).all()) for leaf in leaves)
+
+
 def save(trained: TrainedLSTM, path: str | os.PathLike) -> None:
     """Write weights + normalisation + settings + training record to one file, atomically."""
-    leaves = jax.tree.leaves(eqx.filter(trained.model, eqx.is_array))
-    if not all(bool(jnp.all(jnp.isfinite(leaf))) for leaf in leaves):
+    if not _all_finite(jax.tree.leaves(eqx.filter(trained.model, eqx.is_array))):
         raise TrainingDiverged(f"{path}: refusing to save non-finite LSTM weights")
     buf = io.BytesIO()
     eqx.tree_serialise_leaves(buf, trained.model)
@@ -493,22 +551,29 @@ def load(path: str | os.PathLike) -> TrainedLSTM:
             raw = npz["weights"].tobytes()
     except (OSError, ValueError, KeyError, zipfile.BadZipFile, json.JSONDecodeError, EOFError) as err:
         raise InputError(p, f"not a readable bayes-cliff LSTM weights file ({type(err).__name__}: {err})") from None
-    if not isinstance(header, dict) or header.get("format") != FORMAT:
-        raise InputError(p, f"not a bayes-cliff LSTM weights file (format {header.get('format')!r})")
+    fmt = header.get("format") if isinstance(header, dict) else None
+    if fmt != FORMAT:
+        raise InputError(p, f"not a bayes-cliff LSTM weights file (format {fmt!r}, expected {FORMAT!r})")
     if header.get("version") != VERSION:
         raise InputError(p, f"LSTM weights file version {header.get('version')!r}; this bayes-cliff reads {VERSION}")
     try:
         settings = LSTMSettings(**header["settings"]).check()
-        norm = Normaliser(jnp.asarray(header["normaliser"]["mean"], jnp.float32),
-                          jnp.asarray(header["normaliser"]["std"], jnp.float32))
+        norm = Normaliser(
+            jnp.asarray(header["normaliser"]["mean"], jnp.float32),
+            jnp.asarray(header["normaliser"]["std"], jnp.float32),
+        )
         if norm.mean.shape != (2,) or norm.std.shape != (2,):
             raise ValueError("normaliser must have 2 values per field")
-        like = LSTM(settings.hidden_size, key=jax.random.key(0))
+    except (KeyError, TypeError, ValueError, SettingsError) as err:
+        raise InputError(p, f"LSTM settings in the file's header are not valid ({err})") from None
+    try:
+        like = eqx.filter_eval_shape(LSTM, settings.hidden_size, key=jax.random.key(0))  # shapes only
         model = eqx.tree_deserialise_leaves(io.BytesIO(raw), like)
-    except (KeyError, TypeError, ValueError, SettingsError, RuntimeError) as err:
-        raise InputError(p, f"LSTM weights do not match the configuration in the file's header ({err})") from None
+    except Exception as err:  # equinox raises RuntimeError, TreePathError, ValueError, EOFError for bad bytes
+        msg = str(err).splitlines()[0] if str(err) else type(err).__name__
+        raise InputError(p, f"LSTM weights do not match the configuration in the file's header ({msg})") from None
     leaves = jax.tree.leaves(eqx.filter(model, eqx.is_array)) + [norm.mean, norm.std]
-    if not all(bool(jnp.all(jnp.isfinite(leaf))) for leaf in leaves) or not bool(jnp.all(norm.std > 0)):
+    if not _all_finite(leaves) or not bool(np.all(np.asarray(norm.std) > 0)):
         raise InputError(p, "LSTM weights file holds non-finite values")
     return TrainedLSTM(model, norm, settings, header.get("info", {}), p)
 
@@ -517,23 +582,34 @@ def load(path: str | os.PathLike) -> TrainedLSTM:
 # prediction
 
 
-def predict_arrays(trained: TrainedLSTM, t: np.ndarray, xy: np.ndarray, lengths: np.ndarray, *, n_steps: int):
-    """Padded tracks -> (t (P, n+1) [s], xy (P, n+1, 2) [m]): step 0 = point ``observe``, then every dt.
+#: people per compiled prediction call (inputs are padded to a multiple of this: one compilation per model)
+PREDICT_CHUNK = 256
 
-    Every track must have more than ``observe`` points.
+
+def predict_tracks(trained: TrainedLSTM, tracks: Sequence[tuple[np.ndarray, np.ndarray]], *, n_steps: int):
+    """Tracks ``[(t, xy), ...]`` -> (t (P, n+1) [s], xy (P, n+1, 2) [m]): step 0 = point ``observe``, then every dt.
+
+    Every track must have more than ``observe`` points and ``n_steps`` must not exceed the trained horizon. The
+    model always rolls out its trained horizon over chunks of :data:`PREDICT_CHUNK` people (one compilation) and
+    the result is cut to ``n_steps``.
     """
     s = trained.settings
     o = s.observe
-    ins = []
-    for p in range(t.shape[0]):
-        n = int(lengths[p])
-        i, _ = track_windows(t[p, :n], xy[p, :n], observe=o, n_steps=1, dt=s.dt, anchors=np.array([o]))
-        ins.append(i[0])
-    inputs = jnp.asarray(np.stack(ins), jnp.float32)
-    rel = np.asarray(_predict_jit(trained.model, trained.norm, inputs, n_steps), np.float64)
-    start = xy[:, o]
+    if not 1 <= n_steps <= s.horizon_steps:
+        raise SettingsError(f"lstm: n_steps must be in 1..{s.horizon_steps} (the trained horizon), got {n_steps}")
+    ins = [track_windows(t, xy, observe=o, n_steps=1, dt=s.dt, anchors=np.array([o]))[0][0] for t, xy in tracks]
+    inputs = np.stack(ins).astype(np.float32)
+    pad = -len(ins) % PREDICT_CHUNK
+    inputs = np.concatenate([inputs, np.zeros((pad, o, 2), np.float32)])
+    rel = np.concatenate(
+        [
+            np.asarray(rollout_jit(trained.model, trained.norm, jnp.asarray(chunk), s.horizon_steps))
+            for chunk in np.split(inputs, inputs.shape[0] // PREDICT_CHUNK)
+        ]
+    )[: len(ins), :n_steps].astype(np.float64)
+    start = np.stack([xy[o] for _, xy in tracks])
     out_xy = np.concatenate([start[:, None], start[:, None] + rel], axis=1)
-    out_t = t[:, o][:, None] + s.dt * np.arange(n_steps + 1)[None, :]
+    out_t = np.array([t[o] for t, _ in tracks])[:, None] + s.dt * np.arange(n_steps + 1)[None, :]
     return out_t, out_xy
 
 
@@ -565,18 +641,26 @@ def predict(
     n_steps = int(math.floor(horizon / dt + 1e-9))
     if n_steps < 1:
         raise SettingsError(f"predict: horizon must be at least one step dt={dt:g} s, got {horizon:g}")
-    tr = _at_rate(trajectories, dt)
-    t, xy, lengths = _arrays(tr) if len(tr) else (np.zeros((0, 1)), np.zeros((0, 1, 2)), np.zeros(0, int))
-    ok = lengths > observe
+    tr = _at_rate(trajectories, dt) if len(trajectories) else trajectories
+    tracks = tracks_of(tr)
+    ok = np.array([t.shape[0] > observe for t, _ in tracks], bool)
     if not ok.all():
-        warnings.warn(f"lstm: dropped {int((~ok).sum())} track(s) with {observe} or fewer points (nothing to predict)",
-                      DataWarning, stacklevel=2)
+        warnings.warn(
+            f"lstm: dropped {int((~ok).sum())} track(s) with {observe} or fewer points (nothing to predict)",
+            DataWarning,
+            stacklevel=2,
+        )
     if not ok.any():
         raise SettingsError(f"predict: no track in {tr.name or 'the data'} has more than {observe} points")
-    out_t, out_xy = predict_arrays(trained, t[ok], xy[ok], lengths[ok], n_steps=n_steps)
+    out_t, out_xy = predict_tracks(trained, [tk for tk, keep in zip(tracks, ok, strict=True) if keep], n_steps=n_steps)
     x = out_xy[:, None, :, 0].astype(np.float32)
     y = out_xy[:, None, :, 1].astype(np.float32)
     alive = np.ones(x.shape, bool)
-    attrs = {"dt": float(dt), "horizon": float(horizon), "observe": int(observe), "weights": trained.path,
-             "hidden_size": s.hidden_size}
+    attrs = {
+        "dt": float(dt),
+        "horizon": float(horizon),
+        "observe": int(observe),
+        "weights": trained.path,
+        "hidden_size": s.hidden_size,
+    }
     return Predictions.from_arrays(tr.person_ids[ok], out_t, x, y, alive, "lstm", attrs)
