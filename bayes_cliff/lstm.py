@@ -18,17 +18,21 @@ Data
 
 Loss
     Mean squared error of the normalised per-step displacements over the whole horizon, with the model fed its own
-    predictions. (Tried on ATC, 100 and 1,000 tracks: the squared *position* error over the horizon gave a worse
-    ADE at every horizon, 10 to 60 s; see the benchmark.)
+    predictions. (On ATC, seed 0, the squared *position* error over the horizon, tried first with a slightly larger
+    budget, was worse at every horizon: ADE at 10 s / 60 s of 3.1 / 12.2 m vs 1.8 / 10.1 m with 1,000 tracks,
+    3.1 / 11.7 vs 2.1 / 11.3 m with 100.) Gradients are clipped to a global norm of ``clip_norm`` (1).
 
 Budget rule (the same code and rule for 100 and for 1,000 tracks, nothing tuned per size)
-    A fixed budget of ``max_steps`` Adam steps of ``batch_size`` windows drawn uniformly (with replacement)
-    from the training windows, whatever the data size; ``val_fraction`` of the *tracks* (at least one) is
-    held out; every ``eval_every`` steps the validation loss is computed and training stops early after
-    ``patience`` evaluations without improvement; the best-validation weights are kept. Fewer tracks thus
+    A fixed budget of ``max_steps`` Adam steps (1,500) of ``batch_size`` windows (64) drawn uniformly (with
+    replacement) from the training windows, whatever the data size; ``val_fraction`` of the *tracks* (10 %, at
+    least one) is held out; every ``eval_every`` steps (100) the validation loss is computed, training stops early
+    after ``patience`` (5) checks without improvement, and the best-validation weights are kept. Fewer tracks thus
     see more epochs, and early stopping is what guards against over-fitting.
 
-Everything random takes a ``jax.random`` key; the same key gives the same weights.
+Everything random takes a ``jax.random`` key; the same key gives the same weights. In :func:`train`, the draw of
+``tracks=N`` uses the key itself (``candidates.subset(N, key)``, the draw a map gets from the same key and the same
+candidate set, :func:`training_candidates`); the validation split, initialisation and batches use
+``fold_in(key, 1)``.
 """
 
 from __future__ import annotations
@@ -451,6 +455,8 @@ def _at_rate(trajectories: Trajectories, dt: float) -> Trajectories:
 
 def tracks_of(trajectories: Trajectories) -> list[tuple[np.ndarray, np.ndarray]]:
     """``[(t (T,) [s], xy (T, 2) [m]), ...]`` per person, in person_id order (views, no padding)."""
+    if len(trajectories) == 0:
+        return []
     f = trajectories.frame
     t = f["t"].to_numpy(np.float64)
     xy = f[["x", "y"]].to_numpy(np.float64)
@@ -627,6 +633,8 @@ def predict(
     up to ``floor(horizon / dt)`` steps, whatever the length of the track (evaluation cuts). ``observe`` and
     ``dt`` must be those the model was trained with and ``horizon`` at most its trained horizon, else
     :class:`InputError` naming the weights file. Tracks with too few points are dropped with a DataWarning.
+    Data recorded at a rate more than 5 % away from ``1 / dt`` is first resampled to ``1 / dt`` (DataWarning), and
+    step 0 is then point ``observe`` of the resampled track, as in training.
     """
     from .predictions import Predictions
 
