@@ -10,11 +10,9 @@ from __future__ import annotations
 import dataclasses
 import tomllib
 from pathlib import Path
-from typing import Any, TypeVar
+from typing import Any
 
 from .errors import InputError
-
-T = TypeVar("T")
 
 
 def load(path: str | Path | None) -> dict[str, dict[str, Any]]:
@@ -30,14 +28,14 @@ def load(path: str | Path | None) -> dict[str, dict[str, Any]]:
     except tomllib.TOMLDecodeError as err:
         raise InputError(str(path), f"not valid TOML ({err})") from None
     for name, section in data.items():
-        if name == "name" or name == "description":
+        if name in ("name", "description"):
             continue
         if not isinstance(section, dict):
             raise InputError(str(path), f"top-level key {name!r} must be a table like [{name}]")
     return data
 
 
-def section(config: dict[str, dict[str, Any]], name: str, defaults: T, path: str = "<model>") -> T:
+def section[T](config: dict[str, dict[str, Any]], name: str, defaults: T, path: str = "<model>") -> T:
     """Return the dataclass ``defaults`` with the values of table ``[name]`` put over it."""
     values = config.get(name, {})
     known = {f.name for f in dataclasses.fields(defaults)}

@@ -1,0 +1,184 @@
+"""`bayes-cliff fit` / `score` in-process, the fit() API, settings and the SVI wiring."""
+
+from __future__ import annotations
+
+import json
+import sys
+
+import jax
+import numpy as np
+import pandas as pd
+import pytest
+
+from bayes_cliff import cli
+from bayes_cliff.cliffmap import CliffMap
+from bayes_cliff.cliffmap import read as read_map
+from bayes_cliff.errors import SettingsError
+from bayes_cliff.fitting import FitSettings, GridSettings, Settings, fit, score, settings
+from bayes_cliff.priors import Priors
+from bayes_cliff.readers import read
+
+
+def _tracks(path, seed, n_people=24, standing=False):
+    """People walking along a 3 m wide corridor, half east (θ = 0) and half west (θ = π), 1 Hz."""
+    rng = np.random.default_rng(seed)
+    rows = []
+    for p in range(n_people):
+        east = p % 2 == 0
+        v = 0.0 if standing else rng.normal(1.2, 0.1)
+        y = rng.uniform(0.0, 3.0)
+        x0 = rng.uniform(0.0, 2.0) if east else rng.uniform(10.0, 12.0)
+        for i in range(10):
+            heading = (0.0 if east else np.pi) + rng.normal(0, 0.1)
+            x = x0 + (1 if east else -1) * v * i
+            rows.append((p, float(i), x, y + rng.normal(0, 0.05), v, np.mod(heading + np.pi, 2 * np.pi) - np.pi))
+    pd.DataFrame(rows, columns=["person_id", "t", "x", "y", "speed", "heading"]).to_csv(path, index=False)
+    return path
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory):
+    d = tmp_path_factory.mktemp("fitcli")
+    return {"train": _tracks(d / "train.csv", 0), "test": _tracks(d / "test.csv", 1), "dir": d}
+
+
+@pytest.fixture(scope="module")
+def fitted_csv(data):
+    out = data["dir"] / "map.csv"
+    rc = cli.main(["fit", "--data", str(data["train"]), "--format", "csv", "--out", str(out), "--seed", "3",
+                   "--quiet"])
+    assert rc == 0
+    return out
+
+
+def test_fit_writes_a_readable_map(fitted_csv):
+    cmap = read_map(fitted_csv)
+    assert cmap.n_locations > 20
+    m = np.asarray(cmap.mask)
+    theta = np.asarray(cmap.means[..., 0])[m]
+    near = np.minimum(np.abs(np.angle(np.exp(1j * theta))), np.abs(np.angle(np.exp(1j * (theta - np.pi)))))
+    w = np.asarray(cmap.weights)[m]
+    assert (w[near < 0.3].sum() / w.sum()) > 0.9  # the mass sits on the two walking directions
+    assert np.isfinite(np.asarray(cmap.covs)).all()
+
+
+def test_fit_is_deterministic_and_nc_matches(data, fitted_csv):
+    again = data["dir"] / "again.csv"
+    nc = data["dir"] / "map.nc"
+    base = ["fit", "--data", str(data["train"]), "--format", "csv", "--seed", "3", "--quiet", "--out"]
+    assert cli.main(base + [str(again)]) == 0
+    assert again.read_bytes() == fitted_csv.read_bytes()
+    assert cli.main(base + [str(nc)]) == 0
+    a, b = read_map(fitted_csv), read_map(nc)
+    assert b.counts.sum() > 0 and a.n_locations == b.n_locations
+    np.testing.assert_allclose(np.sort(np.asarray(a.weights[a.mask])), np.sort(np.asarray(b.weights[b.mask])),
+                               rtol=1e-5)
+
+
+def test_score_json(data, fitted_csv, capsys):
+    capsys.readouterr()
+    rc = cli.main(["score", "--map", str(fitted_csv), "--data", str(data["test"]), "--format", "csv", "--json"])
+    assert rc == 0
+    line = capsys.readouterr().out.strip().splitlines()
+    assert len(line) == 1
+    got = json.loads(line[0])
+    assert set(got) == {"loglik_mean", "n_obs", "covered_share"}
+    assert np.isfinite(got["loglik_mean"]) and got["loglik_mean"] > -3.0
+    assert got["n_obs"] > 100 and 0.8 < got["covered_share"] <= 1.0
+    assert cli.main(["score", "--map", str(fitted_csv), "--data", str(data["test"]), "--format", "csv"]) == 0
+    assert "nats per observation" in capsys.readouterr().out
+
+
+def test_score_api_matches_manual(data, fitted_csv):
+    cmap = read_map(fitted_csv)
+    te = read(str(data["test"]), "csv")
+    res = score(cmap, te)
+    obs = te.observations()
+    d = np.hypot(obs["x"][:, None] - np.asarray(cmap.centres[:, 0])[None], obs["y"][:, None]
+                 - np.asarray(cmap.centres[:, 1])[None])
+    idx = d.argmin(1)
+    ok = d.min(1) <= cmap.radius
+    lp = np.asarray(cmap.log_prob(obs["heading"][ok], obs["speed"][ok], idx[ok]))
+    assert res["n_obs"] == ok.sum() and res["n_total"] == len(d)
+    assert res["loglik_mean"] == pytest.approx(lp.mean(), rel=1e-5)
+    # far outside the map nothing is covered
+    far = {k: v.copy() for k, v in obs.items()}
+    far["x"] = far["x"] + 1000.0
+    out = score(cmap, far)
+    assert out["n_obs"] == 0 and out["covered_share"] == 0.0
+
+
+@pytest.mark.parametrize(
+    "extra, message",
+    [
+        (["--out", "MAP.txt"], "end in .csv"),
+        (["--out", "MAP.csv", "--resolution", "0"], "--resolution must be > 0"),
+    ],
+)
+def test_fit_bad_options(data, capsys, extra, message, monkeypatch, tmp_path):
+    monkeypatch.chdir(tmp_path)
+    rc = cli.main(["fit", "--data", str(data["train"]), "--format", "csv", "--quiet"] + extra)
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and len(err) == 1 and message in err[0]
+    assert not list(tmp_path.iterdir())  # nothing written
+
+
+def test_fit_without_moving_people_is_an_error(tmp_path, capsys):
+    standing = _tracks(tmp_path / "standing.csv", 2, standing=True)
+    rc = cli.main(["fit", "--data", str(standing), "--format", "csv", "--out", str(tmp_path / "m.csv"), "--quiet"])
+    err = capsys.readouterr().err
+    assert rc == 2 and "no grid cell" in err
+    assert not (tmp_path / "m.csv").exists()
+
+
+def test_bad_model_file(data, tmp_path, capsys):
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[fit]\nengine = 'mcmc'\n")
+    rc = cli.main(["fit", "--data", str(data["train"]), "--format", "csv", "--out", str(tmp_path / "m.csv"),
+                   "--model", str(bad)])
+    assert rc == 2 and "engine" in capsys.readouterr().err
+    bad.write_text("[grid]\nresolutoin = 2.0\n")
+    rc = cli.main(["fit", "--data", str(data["train"]), "--format", "csv", "--out", str(tmp_path / "m.csv"),
+                   "--model", str(bad)])
+    assert rc == 2 and "unknown key" in capsys.readouterr().err
+
+
+def test_default_model_file_is_the_defaults():
+    from pathlib import Path
+
+    from bayes_cliff.paths import shared_data_dir  # noqa: F401  (import check only)
+
+    toml = Path(__file__).resolve().parents[1] / "models" / "default.toml"
+    assert settings(str(toml)) == Settings(GridSettings(), Priors(), FitSettings())
+
+
+def test_fit_api_options(data):
+    tr = read(str(data["train"]), "csv")
+    with pytest.raises(SettingsError):
+        fit(tr, engine="em")  # no key
+    with pytest.raises(SettingsError):
+        fit(tr, engine="nuts", key=jax.random.key(0))
+    cmap = fit(tr, resolution=2.0, key=jax.random.key(0), progress=False)
+    assert cmap.resolution == 2.0 and cmap.radius == 2.0
+    centres = np.asarray(cmap.centres)
+    np.testing.assert_allclose(centres / 2.0, np.round(centres / 2.0), atol=1e-6)
+
+
+def test_svi_engine_wiring(data, monkeypatch):
+    import bayes_cliff.svi as svi
+
+    tr = read(str(data["train"]), "csv")
+    seen = {}
+
+    def fake_fit_svi(cells, init, priors, key, **kw):
+        seen.update(cells=cells, init=init, priors=priors, key=key, kw=kw)
+        return init
+
+    monkeypatch.setattr(svi, "fit_svi", fake_fit_svi)
+    out = fit(tr, engine="svi", key=jax.random.key(0), progress=False, config={"fit": {"svi_steps": 7}})
+    assert isinstance(seen["init"], CliffMap) and out is seen["init"]
+    assert seen["cells"].n_cells == seen["init"].n_locations
+    assert seen["priors"] == Priors() and seen["kw"]["steps"] == 7 and seen["kw"]["num_draws"] == 100
+    monkeypatch.setitem(sys.modules, "bayes_cliff.svi", None)  # as if svi.py were missing
+    with pytest.raises(SettingsError, match="SVI engine is not installed"):
+        fit(tr, engine="svi", key=jax.random.key(0), progress=False)
