@@ -26,7 +26,7 @@ _EXPORTS = {
     "read_map": ("cliffmap", "read"),
     "write_map": ("cliffmap", "write"),
     "fit": ("fitting", "fit"),
-    "predict": ("predict", "predict"),
+    "predict": ("lhmp", "predict"),
     "evaluate": ("metrics", "evaluate"),
     "Predictions": ("predictions", "Predictions"),
     "kl_divergence": ("kl", "kl_divergence"),
