@@ -150,7 +150,7 @@ def heatmap(ds, variable: str = "kl_pq", background=None, ax=None, resolution: f
     vals = ds[variable].values[both]
     vmax = vmax if vmax is not None else (float(np.nanpercentile(vals, 98)) if vals.size else 1.0)
     rects = [Rectangle((xi - h, yi - h), resolution, resolution) for xi, yi in zip(x[both], y[both], strict=True)]
-    pc = PatchCollection(rects, cmap="inferno", zorder=2)
+    pc = PatchCollection(rects, cmap="YlOrRd", edgecolor="none", zorder=2)  # warmer = larger divergence
     pc.set_array(vals)
     pc.set_clim(0, max(vmax, 1e-9))
     ax.add_collection(pc)

@@ -728,8 +728,9 @@ def _simulate_frame(n_people: int, key: jax.Array, hz: float, layout: FloorPlan,
 def occupancy(layout: FloorPlan | None = None, pixel: float = 0.1, wall: float = 0.3):
     """Occupancy image of the floor plan: ``Background(image, extent)``.
 
-    image: uint8 (rows, cols), 255 = free, 0 = wall or obstacle, ``pixel`` m per pixel; row 0 is the *lowest* y
-    (display with ``imshow(image, extent=extent, origin="lower")``). extent: (xmin, xmax, ymin, ymax) [m].
+    image: uint8 (rows, cols), 255 = free, 0 = wall or obstacle, ``pixel`` m per pixel; row 0 is the *highest* y,
+    as in every :class:`~bayes_cliff.readers.Background` (display with ``imshow(image, extent=extent,
+    origin="upper")``). extent: (xmin, xmax, ymin, ymax) [m].
     Outer walls are ``wall`` m thick, with ``door_width`` openings at the doors.
     """
     layout = default_layout() if layout is None else layout
@@ -737,11 +738,12 @@ def occupancy(layout: FloorPlan | None = None, pixel: float = 0.1, wall: float =
     if key not in _CACHE:
         _remember(key, _rasterise(layout, float(pixel), float(wall)))
     image, extent = _CACHE[key]
+    image = np.flipud(image).copy()  # rasterised bottom-up; images are stored top row first
     try:
         from .readers import Background
     except ImportError:
-        return _Background(image.copy(), extent)
-    return Background(image.copy(), extent)
+        return _Background(image, extent)
+    return Background(image, extent)
 
 
 def _rasterise(layout: FloorPlan, pixel: float, wall: float) -> tuple[np.ndarray, tuple[float, float, float, float]]:

@@ -110,7 +110,7 @@ def test_never_inside_or_through_an_obstacle(scene, frame):
     # and every sample lies on a free pixel of the occupancy image
     img, (x0, x1, y0, y1) = scene.background.image, scene.background.extent
     col = ((xy[:, 0] - x0) / (x1 - x0) * img.shape[1]).astype(int)
-    row = ((xy[:, 1] - y0) / (y1 - y0) * img.shape[0]).astype(int)
+    row = ((y1 - xy[:, 1]) / (y1 - y0) * img.shape[0]).astype(int)  # row 0 is the top (highest y)
     assert (img[row, col] == 255).all()
 
 
@@ -256,10 +256,11 @@ def test_occupancy_image(scene):
     assert img.dtype == np.uint8 and img.shape == (300, 600) and extent == scene.layout.bounds
 
     def pixel(x, y):
-        return img[int((y - extent[2]) / 0.1), int((x - extent[0]) / 0.1)]
+        return img[int((extent[3] - y) / 0.1), int((x - extent[0]) / 0.1)]  # row 0 is the highest y
 
     assert pixel(30.0, 14.5) == 0  # kiosk
-    assert pixel(10.0, 25.0) == 0  # a north shop: row 0 is the lowest y (imshow origin="lower")
+    assert pixel(10.0, 25.0) == 0  # a north shop
+    assert pixel(18.5, 25.0) == 0 and pixel(18.5, 5.0) == 255  # the NW shop is wider than the SW one: not flipped
     assert pixel(10.0, 3.0) == 0  # a south shop
     assert pixel(30.0, 11.0) == 255 and pixel(12.0, 19.0) == 255  # concourse, a goal
     assert pixel(0.1, 15.0) == 255 and pixel(0.1, 20.0) == 0  # west door opening in the wall
