@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import dataclasses
 import sys
+from dataclasses import dataclass
 from pathlib import Path
 
 from ..errors import SettingsError
@@ -21,8 +23,10 @@ def add_arguments(parser) -> None:
     parser.add_argument("--out", required=True, metavar="PRED.parquet", help="predictions file to write")
     parser.add_argument("--method", default="cliff", choices=("cliff", "cvm", "lstm"), help="default: cliff")
     parser.add_argument("--weights", metavar="WEIGHTS", help="trained LSTM (train-lstm --out); for --method lstm")
-    parser.add_argument("--mode", default="default", choices=MODES,
+    parser.add_argument("--mode", choices=MODES,
                         help="default (true radius) or reference (the published code, quirks included)")
+    parser.add_argument("--model", metavar="TOML",
+                        help="model configuration whose [rollout] table sets defaults (explicit flags override it)")
     parser.add_argument("--preset", choices=PRESETS, help="the paper's protocol; explicit flags override it")
     parser.add_argument("--dt", type=float, metavar="S", help="time step [s] (default 0.4, or the preset's)")
     parser.add_argument("--horizon", type=float, metavar="S", help="prediction horizon [s] (default 12)")
@@ -37,12 +41,47 @@ def add_arguments(parser) -> None:
                         help="background for --plot (yaml or known image; default: a known one beside the data)")
 
 
+@dataclass(frozen=True)
+class RolloutTable:
+    """The ``[rollout]`` table of a model TOML: defaults for ``predict`` (``None`` = the preset's or built-in)."""
+
+    preset: str | None = None
+    mode: str | None = None
+    dt: float | None = None
+    horizon: float | None = None
+    beta: float | None = None
+    radius: float | None = None
+    samples: int | None = None
+    observe: int | None = None
+    min_duration: float | None = None
+
+
+def apply_model(args) -> None:
+    """Fill the flags the user left out from the ``[rollout]`` table of ``--model``; then default the mode."""
+    if getattr(args, "model", None):
+        from .. import config
+
+        table = config.section(config.load(args.model), "rollout", RolloutTable(), args.model)
+        for name in dataclasses.fields(table):
+            value = getattr(table, name.name)
+            if value is not None and getattr(args, name.name, None) is None:
+                setattr(args, name.name, value)
+        if args.preset is not None and args.preset not in PRESETS:
+            raise SettingsError(f"{args.model}: [rollout] preset must be one of {', '.join(PRESETS)}")
+        if args.mode is not None and args.mode not in MODES:
+            raise SettingsError(f"{args.model}: [rollout] mode must be one of {', '.join(MODES)}")
+    if args.mode is None:
+        args.mode = "default"
+
+
 def run(args) -> int:
     import warnings
 
     from tqdm import tqdm
 
     from ..lhmp import resolve_settings
+
+    apply_model(args)
 
     if args.method == "cliff" and not args.map:
         raise SettingsError("predict: --method cliff needs --map MAP")
