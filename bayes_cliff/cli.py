@@ -28,6 +28,13 @@ COMMANDS = {
 }
 
 
+#: commands whose ``--out`` is a folder (every other command's ``--out`` / ``--plot`` is a file)
+FOLDER_OUTPUTS = ("demo", "paper")
+
+#: the range of ``--seed`` (``jax.random.key`` takes a signed 64-bit integer)
+SEED_MIN, SEED_MAX = -(2**63), 2**63 - 1
+
+
 class _Parser(argparse.ArgumentParser):
     def error(self, message: str):  # one line, exit 2 (argparse's own convention)
         self.exit(2, f"{self.prog}: error: {message}\n")
@@ -54,8 +61,19 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    seed = getattr(args, "seed", None)
+    if isinstance(seed, int) and not SEED_MIN <= seed <= SEED_MAX:  # jax.random.key takes a 64-bit integer
+        print(f"bayes-cliff {args.command}: error: --seed must be an integer in [{SEED_MIN}, {SEED_MAX}], got {seed}",
+              file=sys.stderr)
+        return 2
     warnings.showwarning = _show_warning
     try:
+        if args.command not in FOLDER_OUTPUTS:  # a bad --out / --plot fails now, not after the work
+            from .atomic import check_target
+
+            for name in ("out", "plot"):
+                if getattr(args, name, None):
+                    check_target(getattr(args, name))
         return int(args._run(args) or 0)
     except BayesCliffError as err:
         print(f"bayes-cliff {args.command}: error: {err}", file=sys.stderr)

@@ -36,6 +36,15 @@ TABLE_COLUMNS = (
 COV_FLOOR = 1e-6
 
 
+def wrap_theta32(theta) -> np.ndarray:
+    """Headings [rad] wrapped to [0, 2π) such that they stay below 2π once stored as float32 (float64 out).
+
+    ``np.mod`` gives values just below 2π (e.g. 2π − 1e-15) that round to float32 2π (6.2831855 > 2π); those are 0.
+    """
+    theta = np.mod(np.asarray(theta, np.float64), TWO_PI)
+    return np.where(theta.astype(np.float32) >= TWO_PI, 0.0, theta)
+
+
 @dataclasses.dataclass(frozen=True)
 class CliffMap:
     """A CLiFF map (point estimate, or posterior draws along a leading ``draw`` axis).
@@ -98,6 +107,8 @@ class CliffMap:
             return self
         theta = self.means[..., 0]
         mean_theta = jnp.mod(jnp.arctan2(jnp.sin(theta).mean(0), jnp.cos(theta).mean(0)), TWO_PI)
+        # float32 mod can give 2π (tiny negative input) or a negative denormal (which XLA compares as 0)
+        mean_theta = jnp.where((mean_theta >= TWO_PI) | (mean_theta <= 0), 0.0, mean_theta)
         means = jnp.stack([mean_theta, self.means[..., 1].mean(0)], axis=-1)
         weights = self.weights.mean(0)
         weights = weights / jnp.maximum(weights.sum(-1, keepdims=True), 1e-30)
@@ -187,7 +198,7 @@ class CliffMap:
             row = int(np.flatnonzero(raw_w < 0)[0])
             raise InputError(source, "negative mixture weight", row=row + 1, column="weight (9)")
         weights[loc_of_row, slot] = raw_w
-        means[loc_of_row, slot, 0] = np.mod(t["theta"].to_numpy(), TWO_PI)
+        means[loc_of_row, slot, 0] = wrap_theta32(t["theta"].to_numpy())
         means[loc_of_row, slot, 1] = t["rho"].to_numpy()
         covs[loc_of_row, slot] = t[["c_tt", "c_tr", "c_rt", "c_rr"]].to_numpy().reshape(-1, 2, 2)
         mask[loc_of_row, slot] = True
@@ -330,6 +341,12 @@ def read_table(path: str | Path) -> pd.DataFrame:
         raw = fields[r][c].strip()
         what = "is not a finite number" if raw.lower() in {"nan", "inf", "-inf", "+inf"} else "is not a number"
         raise InputError(str(path), f"value {raw!r} {what}", row=rows[r][0], column=f"{TABLE_COLUMNS[c]} ({c + 1})")
+    theta = values["theta"].to_numpy(np.float64)
+    bad = np.abs(theta) > TWO_PI + 1e-6
+    if bad.any():
+        r = int(np.argmax(bad))
+        raise InputError(str(path), f"heading {theta[r]:.6g} is outside [-2pi, 2pi] rad: is this map's θ in degrees? "
+                         "the reference CSV stores radians", row=rows[r][0], column="theta (3)")
     return values.astype(np.float64)
 
 

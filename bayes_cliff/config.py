@@ -42,4 +42,30 @@ def section[T](config: dict[str, dict[str, Any]], name: str, defaults: T, path: 
     unknown = sorted(set(values) - known)
     if unknown:
         raise InputError(path, f"[{name}] has unknown key(s) {', '.join(unknown)}; known: {', '.join(sorted(known))}")
+    for f in dataclasses.fields(defaults):
+        if f.name in values and not _type_ok(values[f.name], f.type):
+            raise InputError(path, f"[{name}] {f.name} = {values[f.name]!r} is not of type {_type_name(f)}")
     return dataclasses.replace(defaults, **values)
+
+
+#: annotation word -> the TOML value types it accepts (an int is a valid float; a bool is not a number)
+_ACCEPTS = {"float": (int, float), "int": (int,), "str": (str,), "bool": (bool,)}
+
+
+def _words(annotation) -> list[str]:
+    text = annotation if isinstance(annotation, str) else getattr(annotation, "__name__", str(annotation))
+    return [w.strip() for w in text.split("|")]
+
+
+def _type_name(f) -> str:
+    return " or ".join(w for w in _words(f.type) if w != "None")
+
+
+def _type_ok(value, annotation) -> bool:
+    """Whether a TOML value fits a field annotated ``annotation`` (unknown annotations are not checked)."""
+    words = [w for w in _words(annotation) if w != "None"]
+    if not words or any(w not in _ACCEPTS for w in words):
+        return True
+    if isinstance(value, bool):
+        return "bool" in words
+    return any(isinstance(value, _ACCEPTS[w]) for w in words)

@@ -26,8 +26,32 @@ def wrap_angle(x):
 def wrap_positive(x):
     """Wrap angles [rad] into [0, 2π)."""
     out = jnp.mod(x, TWO_PI)
-    # float32 mod can round up to exactly 2π for tiny negative inputs
-    return jnp.where(out >= TWO_PI, 0.0, out)
+    # float32 mod can round up to exactly 2π for tiny negative inputs, and returns a negative denormal as it is
+    # (which XLA compares as 0: "<= 0" catches it)
+    return jnp.where((out >= TWO_PI) | (out <= 0), 0.0, out)
+
+
+def cholesky_2x2(cov):
+    """Lower Cholesky factor of (..., 2, 2) covariances, closed form, safe against float32 round-off.
+
+    A positive-definite matrix whose condition number nears 1/eps (e.g. a θ variance of 20 rad² beside a speed
+    variance of 1e-6 (m/s)², both correlated) can come out of float32 arithmetic with ``Σρρ − Σθρ²/Σθθ`` a
+    round-off below 0, where ``jnp.linalg.cholesky`` gives NaN. Here a Schur complement within 16·eps·Σρρ of 0
+    is set to 16·eps·Σρρ (a change below float32 resolution); a clearly indefinite matrix still gives NaN.
+    """
+    cov = jnp.asarray(cov)
+    if not jnp.issubdtype(cov.dtype, jnp.floating):
+        cov = cov.astype(jnp.float32)
+    tt, rr = cov[..., 0, 0], cov[..., 1, 1]
+    tr = 0.5 * (cov[..., 0, 1] + cov[..., 1, 0])
+    a = jnp.sqrt(tt)
+    b = tr / a
+    schur = rr - b * b
+    tol = 16.0 * jnp.finfo(cov.dtype).eps * jnp.abs(rr)
+    schur = jnp.where(jnp.abs(schur) <= tol, tol, schur)
+    c = jnp.sqrt(schur)
+    zero = jnp.zeros_like(a)
+    return jnp.stack([jnp.stack([a, zero], -1), jnp.stack([b, c], -1)], -2)
 
 
 class SemiWrappedNormal(Distribution):
@@ -63,7 +87,7 @@ class SemiWrappedNormal(Distribution):
         if loc.shape[-1:] != (2,):
             raise ValueError(f"loc must end in an axis of size 2 (θ, ρ), got shape {loc.shape}")
         if covariance_matrix is not None:
-            scale_tril = jnp.linalg.cholesky(jnp.asarray(covariance_matrix))
+            scale_tril = cholesky_2x2(covariance_matrix)
         scale_tril = jnp.asarray(scale_tril)
         loc, scale_tril = promote_shapes(loc[..., None], scale_tril)
         batch_shape = lax.broadcast_shapes(jnp.shape(loc)[:-2], jnp.shape(scale_tril)[:-2])

@@ -44,7 +44,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
-from .cliffmap import COV_FLOOR, CliffMap
+from .cliffmap import COV_FLOOR, CliffMap, wrap_theta32
 from .errors import DataWarning, SettingsError
 from .grid import CellObservations, RaggedCells, _ranges, numpy_rng, pack_rows, row_buckets
 from .priors import Priors
@@ -507,8 +507,7 @@ def to_cliffmap(cells: RaggedCells | CellObservations, params: EMParams, *, sour
     w = np.where(alive, w, 0.0)
     w = w / np.maximum(w.sum(1, keepdims=True), 1e-30)
     means = np.where(alive[..., None], means, 0.0)
-    means[..., 0] = np.mod(means[..., 0], TWO_PI)
-    means[..., 0] = np.where(means[..., 0] >= TWO_PI, 0.0, means[..., 0])
+    means[..., 0] = wrap_theta32(means[..., 0])  # [0, 2π) also after the float32 cast below
     covs = np.where(alive[..., None, None], covs, np.eye(2))
     f32 = partial(jnp.asarray, dtype=jnp.float32)
     return CliffMap(

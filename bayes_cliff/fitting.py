@@ -78,7 +78,28 @@ def settings(config: dict[str, Any] | str | None = None, source: str = "<model>"
         raise SettingsError(f"{source}: {err}") from None
     if out.fit.engine not in ENGINES:
         raise SettingsError(f"{source}: [fit] engine must be one of {', '.join(ENGINES)} (got {out.fit.engine!r})")
+    _check_values(out, source)
     return out
+
+
+def _check_values(s: Settings, source: str) -> None:
+    """SettingsError naming the configuration for a value out of range (before any data are read)."""
+    from .em import _check_priors
+
+    g, f = s.grid, s.fit
+    problems = []
+    if not (g.resolution > 0 and (g.radius is None or g.radius > 0)):
+        problems.append(f"[grid] resolution and radius must be > 0 m (got {g.resolution}, {g.radius})")
+    if g.min_count < 1:
+        problems.append(f"[grid] min_count must be >= 1 (got {g.min_count})")
+    if f.windings < 0 or f.max_iter < 0 or f.round_steps < 1 or f.row_length < 1 or f.init_size < 1:
+        problems.append("[fit] windings and max_iter must be >= 0; round_steps, row_length and init_size >= 1")
+    try:
+        _check_priors(s.priors)
+    except SettingsError as err:
+        problems.append(str(err))
+    if problems:
+        raise SettingsError(f"{source}: {problems[0]}")
 
 
 def cells_of(trajectories, grid: GridSettings) -> RaggedCells:

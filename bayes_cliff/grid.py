@@ -36,6 +36,8 @@ TWO_PI = 2.0 * np.pi
 MIN_COUNT = 5
 #: default speed [m/s] below which a sample counts as not moving
 MIN_SPEED = 0.05
+#: largest gathering radius, in grid steps (the stencil of (2·radius/resolution + 1)² bins is held in memory)
+MAX_RADIUS_STEPS = 50
 
 
 class CellObservations(NamedTuple):
@@ -226,10 +228,17 @@ def gather_cells(
     if len(x) == 0:
         return empty_cells(resolution, radius)
 
+    if radius / resolution > MAX_RADIUS_STEPS:
+        raise SettingsError(f"radius {radius:g} m is {radius / resolution:.3g} grid steps of {resolution:g} m; at most "
+                            f"{MAX_RADIUS_STEPS} (use a coarser resolution or a smaller radius)")
     ox, oy = float(origin[0]), float(origin[1])
+    m = int(math.floor(radius / resolution + 0.5))
+    span = max(float(np.ptp(x)), float(np.ptp(y))) / resolution + 2 * m + 2
+    if span**2 >= 2.0**62:  # bin keys (i * ny + j) must fit in int64
+        raise SettingsError(f"a {resolution:g} m grid over x {x.min():.6g} .. {x.max():.6g} m, y {y.min():.6g} .. "
+                            f"{y.max():.6g} m has too many cells (an outlying position? or use a coarser resolution)")
     bi = np.floor((x - ox) / resolution + 0.5).astype(np.int64)
     bj = np.floor((y - oy) / resolution + 0.5).astype(np.int64)
-    m = int(math.floor(radius / resolution + 0.5))
     i0, j0 = bi.min() - m, bj.min() - m
     ny = int(bj.max() - j0 + m + 1)
     key = (bi - i0) * ny + (bj - j0)
@@ -242,7 +251,9 @@ def gather_cells(
     # stencil offsets whose bin can hold a point within the radius of the centre
     near = (np.maximum(np.abs(di) - 0.5, 0) ** 2 + np.maximum(np.abs(dj) - 0.5, 0) ** 2) * resolution**2 <= radius**2
     stencil = (di[near] * ny + dj[near]).astype(np.int64)
-    candidates = np.unique((bins[:, None] + stencil[None, :]).reshape(-1))
+    chunk = max(1, max_pairs // len(stencil))  # bins x stencil pairs, a chunk of bins at a time (bounded memory)
+    candidates = np.unique(np.concatenate([np.unique((bins[lo : lo + chunk, None] + stencil[None, :]).reshape(-1))
+                                           for lo in range(0, len(bins), chunk)]))
 
     moving_sample = rho >= min_speed
     r2 = radius**2 * (1 + 1e-9)

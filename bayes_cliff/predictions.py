@@ -116,6 +116,18 @@ class Predictions:
         methods = df["method"].unique()
         if len(methods) != 1:
             raise InputError(str(path), f"expected one method per file, found {list(methods)}")
+        for c in ("t", "x", "y"):
+            try:
+                v = df[c].to_numpy(np.float64)
+            except (TypeError, ValueError):
+                raise InputError(str(path), f"column {c} is not numeric ({df[c].dtype})", column=c) from None
+            bad = ~np.isfinite(v)
+            if bad.any():  # row: 1-based row of the stored table
+                i = int(np.argmax(bad))
+                raise InputError(str(path), f"{c} is {v[i]}: predicted times and positions must be finite "
+                                 f"({int(bad.sum())} such rows)", row=i + 1, column=c)
+        if df["alive"].dtype != bool:
+            raise InputError(str(path), f"column alive must be boolean, not {df['alive'].dtype}", column="alive")
         df = df.sort_values(["person", "sample", "step"], kind="stable")
         people = df["person"].unique()
         p, s, n = len(people), int(df["sample"].max()) + 1, int(df["step"].max()) + 1

@@ -61,6 +61,10 @@ ETH_UCY_FPS = 25.0
 _MAX_MEDIAN_SPEED = 20.0
 #: positions beyond this [m] mean the file is not in metres (not checked for ``csv``: it may be in map coordinates)
 _MAX_POSITION = 5000.0
+#: a speed the file gives above this [m/s] is not a person walking (a corrupt cell, or another unit)
+MAX_SPEED = 50.0
+#: a heading the file gives outside [-this, this] [rad] is not radians (degrees?)
+_MAX_ABS_HEADING = 2.0 * np.pi + 1e-6
 
 
 @dataclass(frozen=True)
@@ -151,7 +155,10 @@ class _Table:
         except (ValueError, UnicodeError, _arrow_error()) as err:
             self._raise_shape()
             msg = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
-            raise InputError(self.path, f"cannot parse as {fmt}: {msg}") from None
+            row = None
+            if isinstance(err, UnicodeDecodeError):  # name the line holding the first byte that is not text
+                row = int(np.count_nonzero(np.frombuffer(self.data[: err.start], np.uint8) == 10)) + 1
+            raise InputError(self.path, f"cannot parse as {fmt}: {msg}", row=row) from None
         if spec.header:
             df.columns = [str(c).strip() for c in df.columns]
             self.labels = {c: c for c in df.columns}
@@ -231,7 +238,7 @@ class _Table:
         bad = (v != np.round(v)) | (np.abs(v) > 2**53)
         if bad.any():
             i = int(np.argmax(bad))
-            raise self.error(f"{column} must be a whole number, got {self.df[column].iloc[i]!r}", i, column)
+            raise self.error(f"{column} must be a whole number, got {float(v[i])!r}", i, column)
         return v.astype(np.int64)
 
     def labels_of(self, column: str) -> np.ndarray:
@@ -277,6 +284,7 @@ def _read_file(path: Path, fmt: str) -> tuple[dict[str, np.ndarray], _Table]:
         for c in ("x", "y", "speed"):
             cols[c] = cols[c] * spec.scale
     _check_units(tab, fmt, cols, use)
+    _check_velocity(tab, cols, use)
     keep = _check_time_order(tab, cols, use["t"], use["id"])
     if not keep.all():
         cols = {c: v[keep] for c, v in cols.items()}
@@ -309,6 +317,24 @@ def _check_units(tab: _Table, fmt: str, cols: dict[str, np.ndarray], use: dict[s
         hint = "try --format atc" if fmt == "atc-1hz" else f"format {fmt} expects metres"
         raise tab.error(f"positions up to {biggest:.0f} m, median speed {median:.0f} m/s: is this file in "
                         f"millimetres? {hint}", i, column)
+
+
+def _check_velocity(tab: _Table, cols: dict[str, np.ndarray], use: dict[str, str]):
+    """InputError at the first speed the file gives that is negative or absurd, or heading that is not radians."""
+    if "speed" in cols:
+        speed = cols["speed"]
+        bad = (speed < 0) | (speed > MAX_SPEED)
+        if bad.any():
+            i = int(np.argmax(bad))
+            what = "negative" if speed[i] < 0 else f"above {MAX_SPEED:g} m/s, not a walking speed"
+            raise tab.error(f"speed {speed[i]:.6g} m/s is {what} (the speed column must be m/s >= 0)", i, use["speed"])
+    if "heading" in cols:
+        heading = cols["heading"]
+        bad = np.abs(heading) > _MAX_ABS_HEADING
+        if bad.any():
+            i = int(np.argmax(bad))
+            raise tab.error(f"heading {heading[i]:.6g} is outside [-2pi, 2pi] rad: is this column in degrees? "
+                            "headings must be radians", i, use["heading"])
 
 
 def _check_time_order(tab: _Table, cols: dict[str, np.ndarray], t_col: str, id_col: str) -> np.ndarray:

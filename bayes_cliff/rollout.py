@@ -164,7 +164,7 @@ def blend_heading(theta, theta_s, beta):
     lam = jnp.where(d2 > 0, jnp.exp(-beta * jnp.where(d2 > 0, d2, 1.0)), 1.0)
     rot = jnp.arctan2(lam * jnp.sin(d), (1.0 - lam) + lam * jnp.cos(d))
     out = jnp.mod(theta + rot, TWO_PI)
-    return jnp.where(out >= TWO_PI, 0.0, out), lam
+    return jnp.where((out >= TWO_PI) | (out <= 0), 0.0, out), lam
 
 
 # ------------------------------------------------------------------------------------------------ the program
@@ -199,6 +199,9 @@ def cliff_program(xy0, speed0, heading0, draw, rmap: RolloutMap | None, *, n_ste
     """
     n = xy0.shape[0]
     heading0 = jnp.mod(heading0, TWO_PI)
+    # float32 mod of a tiny negative angle rounds up to 2π, and of a negative denormal returns it (XLA compares
+    # denormals as 0, so "< 0" misses it; "<= 0" catches it and leaves 0 as it is)
+    heading0 = jnp.where((heading0 >= TWO_PI) | (heading0 <= 0), 0.0, heading0)
 
     def step(carry, _):
         pos, last, heading, speed, alive = carry

@@ -274,7 +274,10 @@ class Trajectories:
         t = self._col("t")
         first, last = self._starts, self._starts + self._lengths - 1
         t0, dur = t[first], t[last] - t[first]
-        m = np.floor(dur * hz + 1e-6).astype(np.int64) + 1  # new samples per track
+        # new samples per track; the slack covers the rounding of large (unix) times, ~1e-7 s at 1e9 s, which at
+        # 30 Hz is 4e-6 of a sample: a track sampled at hz must keep its last point
+        slack = 1e-6 + 8.0 * np.spacing(np.maximum(np.abs(t[first]), np.abs(t[last]))) * hz
+        m = np.floor(dur * hz + slack).astype(np.int64) + 1
         owner = np.repeat(np.arange(self.n_people), self._lengths)
         # lay the tracks end to end on one increasing axis, 1 s apart, so that one np.interp does them all
         base = np.r_[0.0, np.cumsum(dur + 1.0)[:-1]]
@@ -282,8 +285,11 @@ class Trajectories:
         new_owner = np.repeat(np.arange(self.n_people), m)
         k = np.arange(len(new_owner)) - np.repeat(np.r_[0, np.cumsum(m)[:-1]], m)
         tau = np.minimum(k / hz, dur[new_owner])
-        at = base[new_owner] + tau
-        out = {"person_id": self._ids[new_owner], "t": t0[new_owner] + tau}
+        t_new = t0[new_owner] + tau
+        # interpolate at the times reported (t_new - t0 is exact), not at t0 + tau's unrounded value: with unix
+        # times (~1e9 s) the two differ by up to 1e-7 s, enough to move a resampled heading by 1e-6 rad
+        at = base[new_owner] + (t_new - t0[new_owner])
+        out = {"person_id": self._ids[new_owner], "t": t_new}
         for c in ("x", "y", "speed"):
             out[c] = np.interp(at, axis, self._col(c))
         # unwrapping the whole column adds a constant multiple of 2 pi per track, which the final wrap removes

@@ -129,11 +129,11 @@ def run(args) -> int:
         "test_people": len(test),
         "map_locations": cmap.n_locations,
         "map_components": cmap.n_active_components(),
-        "kl_truth_fit_mean": float(div.kl_pq.mean()),
-        "seconds": {k: round(v, 2) for k, v in timings.items()},
-    }
+        "kl_truth_fit_mean": round(float(div.kl_pq.mean()), 6),
+    }  # no wall-clock times in files: the same seed must give byte-identical outputs (they are printed below)
     with atomic_path(out / "summary.json") as tmp:
         tmp.write_text(json.dumps(summary, indent=2))
+    print("[demo] seconds per stage: " + ", ".join(f"{k} {v:.1f}" for k, v in timings.items()))
     cols = ["method", "horizon_s", "n_people", "ade_mean", "fde_mean", "ade_min5", "alive_share"]
     print(table[[c for c in cols if c in table.columns]].to_string(index=False, float_format="%.2f"))
     print(f"[demo] wrote {len(list(out.iterdir()))} files to {out}/ "
