@@ -1,0 +1,178 @@
+"""Data efficiency: ADE/FDE at the longest horizon against the number of training tracks (the paper's Fig. 3).
+
+For N = 100, 200, ..., 1000 training tracks (>= 60 s, ATC ``_train`` files) in R nested random draws, build the
+CLiFF map (EM, 1 m grid) and train the LSTM on the same draw; evaluate CLiFF-LHMP, the LSTM and CVM on the same
+test tracks (``_test`` files, >= 60 s), preset ``atc-paper``. Table: mean ± std over draws per (N, method);
+figure: ADE and FDE against N, shaded one std.
+
+    python -m analysis.data_efficiency [--quick] [--out paper/build]
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+if __package__ in (None, ""):  # run as a file: make `analysis` importable
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from analysis import common  # noqa: E402
+from bayes_cliff.paper import Context, StageResult  # noqa: E402
+
+METRICS = ["ade_mean", "fde_mean", "ade_min5", "fde_min5", "n_people", "alive_share"]
+TITLE = "Data efficiency: error at the longest horizon against the number of training tracks"
+
+
+def sweep(ctx: Context) -> pd.DataFrame:
+    """Long metrics table over every (N, repetition, method, horizon): columns of ``evaluate`` + n_train, repetition.
+
+    Repetitions are the outer loop, so that an interrupted run already holds whole curves for the first draws.
+    """
+    s = ctx.settings
+    jobs = [(n, r) for r in range(s.repetitions) for n in s.sizes]
+    parts = []
+    for n, r in common.progress(jobs, ctx, desc="data efficiency (N, draw)"):
+        parts.append(common.cliff_metrics(ctx, n, r))
+        parts.append(common.lstm_metrics(ctx, n, r))
+    for r in range(s.repetitions):
+        cvm = common.cvm_metrics(ctx, r)
+        parts += [cvm.assign(n_train=n) for n in s.sizes]
+    return pd.concat(parts, ignore_index=True)
+
+
+def summarise(long: pd.DataFrame, horizon: float) -> pd.DataFrame:
+    """Mean ± std over draws per (n_train, method) at ``horizon``."""
+    cols = [c for c in METRICS if c in long.columns]
+    return common.mean_std(common.at_horizon(long, horizon), ["n_train", "method"], cols)
+
+
+def pretty(summary: pd.DataFrame) -> pd.DataFrame:
+    """One row per N: 'mean ± std' ADE and FDE per method (the table of the report)."""
+    rows = []
+    methods = [m for m in ("cliff", "lstm", "cvm") if m in set(summary["method"])]
+    for n, g in summary.groupby("n_train", sort=True):
+        row = {"N": int(n)}
+        for metric in ("ade_mean", "fde_mean"):
+            for m in methods:
+                r = g[g["method"] == m]
+                if len(r):
+                    name = f"{common.LABELS[m]} {metric.split('_')[0].upper()} [m]"
+                    row[name] = common.pm(float(r[metric].iloc[0]), float(r[f"{metric}_std"].iloc[0]))
+        rows.append(row)
+    return pd.DataFrame(rows)
+
+
+def figure(summary: pd.DataFrame, ctx: Context, horizon: float) -> str:
+    plt = common.style()
+    fig, axes = plt.subplots(1, 2, figsize=(10, 3.8), sharex=True)
+    for ax, metric, label in zip(axes, ("ade_mean", "fde_mean"), ("ADE", "FDE"), strict=True):
+        for m in ("lstm", "cliff"):
+            g = summary[summary["method"] == m].sort_values("n_train")
+            if not len(g):
+                continue
+            x, y, sd = g["n_train"].to_numpy(), g[metric].to_numpy(), g[f"{metric}_std"].to_numpy()
+            ax.plot(x, y, "o-", color=common.COLORS[m], label=common.LABELS[m], lw=2, ms=4)
+            ax.fill_between(x, y - sd, y + sd, color=common.COLORS[m], alpha=0.22, lw=0)
+        g = summary[summary["method"] == "cvm"]
+        if len(g):
+            ax.axhline(float(g[metric].mean()), color=common.COLORS["cvm"], ls="--", lw=1.2, label="CVM (no training)")
+        ax.set_xlabel("training tracks N")
+        ax.set_ylabel(f"{label} [m]")
+        ax.set_title(f"{label} at {horizon:g} s")
+        ax.set_xticks(sorted(summary["n_train"].unique()))
+        ax.set_ylim(bottom=0)
+    axes[0].legend(loc="upper right")
+    fig.tight_layout()
+    return common.save_figure(fig, ctx, "data_efficiency")
+
+
+def growth(summary: pd.DataFrame, method: str, metric: str) -> float:
+    """Relative change [%] of ``metric`` from the largest N to the smallest N."""
+    g = summary[summary["method"] == method].set_index("n_train")[metric]
+    if len(g) < 2:
+        return float("nan")
+    return 100.0 * (g.loc[g.index.min()] / g.loc[g.index.max()] - 1.0)
+
+
+def claims(summary: pd.DataFrame, horizon: float) -> list[dict]:
+    ns = sorted(summary["n_train"].unique())
+    lo, hi = ns[0], ns[-1]
+    out = []
+    cliff_a = growth(summary, "cliff", "ade_mean")
+    for m, paper_ade, paper_fde, rule in (("cliff", 4, 1, "stable: ADE growth < 10%"),
+                                          ("lstm", 35, 27, "degrades: ADE growth > 10% and > 2x CLiFF-LHMP's")):
+        a, f = growth(summary, m, "ade_mean"), growth(summary, m, "fde_mean")
+        holds = (a < 10) if m == "cliff" else (a > 10 and a > 2 * max(cliff_a, 0))
+        out.append({"claim": f"{common.LABELS[m]}: error growth from {hi} to {lo} training tracks at {horizon:g} s "
+                             f"({rule})",
+                    "paper": f"ADE +{paper_ade}%, FDE +{paper_fde}% (1000 -> 100)",
+                    "this_run": f"ADE {a:+.1f}%, FDE {f:+.1f}%", "holds": bool(holds)})
+    piv = summary.pivot(index="n_train", columns="method", values=["ade_mean", "fde_mean"])
+    if {"cliff", "lstm"} <= set(summary["method"]):
+        better_ade = piv["ade_mean"]["cliff"] < piv["ade_mean"]["lstm"]
+        better_fde = piv["fde_mean"]["cliff"] < piv["fde_mean"]["lstm"]
+        out.append({"claim": f"CLiFF-LHMP beats the LSTM at {horizon:g} s for every N",
+                    "paper": "yes, N = 100..1000",
+                    "this_run": f"ADE lower at {int(better_ade.sum())}/{len(ns)} N, FDE lower at "
+                                f"{int(better_fde.sum())}/{len(ns)} N",
+                    "holds": bool(better_ade.all() and better_fde.all())})
+        sd = summary.pivot(index="n_train", columns="method", values="ade_mean_std")
+        big = sd.index > 200
+        if big.any() and (summary["repetitions"] > 1).all():
+            lower = sd.loc[big, "cliff"] < sd.loc[big, "lstm"]
+            out.append({"claim": "std of CLiFF-LHMP's ADE below the LSTM's for N > 200",
+                        "paper": "yes", "this_run": f"{int(lower.sum())}/{int(big.sum())} N",
+                        "holds": bool(lower.all())})
+    return out
+
+
+def run(ctx: Context) -> StageResult:
+    s = ctx.settings
+    long = sweep(ctx)
+    summary = summarise(long, s.horizon)
+    fig = figure(summary, ctx, s.horizon)
+    table = pretty(summary)
+    cl = claims(summary, s.horizon)
+    people = summary["n_people"].median() if "n_people" in summary else np.nan
+    alive = summary[summary["method"] == "cliff"].set_index("n_train")["alive_share"]
+
+    def people_of(method: str) -> float:
+        return float(summary.loc[summary["method"] == method, "n_people"].mean())
+
+    lstm_s = ctx.settings.lstm_settings()
+    text = (
+        f"{len(s.sizes)} training-set sizes x {s.repetitions} nested random draws; the map and the LSTM get the "
+        f"same tracks. Test: {len(ctx.data.test)} tracks >= {s.min_duration:g} s, of which the protocol's filters "
+        f"(standing people, too short after the observation) keep ~{people:.0f} with a value at {s.horizon:g} s; "
+        f"{s.samples} CLiFF-LHMP samples per person, error = mean over a person's live samples, then over people; "
+        "mean ± std over draws. CVM needs no training data: one dashed line. "
+        f"A CLiFF-LHMP rollout ends where the map has no location within r_s and is scored only while alive: at "
+        f"{s.horizon:g} s, {100 * alive.iloc[0]:.0f}% of the rollouts are alive with N = {alive.index[0]} and "
+        f"{100 * alive.iloc[-1]:.0f}% with N = {alive.index[-1]} (the LSTM and CVM always run to the horizon), so "
+        f"at {s.horizon:g} s CLiFF-LHMP's mean is over the ~{people_of('cliff'):.0f} people with a live rollout "
+        f"there and the LSTM's over ~{people_of('lstm'):.0f} (the paper's protocol; compare the horizon figure). "
+        f"LSTM: hidden {lstm_s.hidden_size}, Adam lr {lstm_s.learning_rate:g}, batch {lstm_s.batch_size}, at most "
+        f"{lstm_s.max_steps} steps with early stopping on 10% held-out tracks (patience {lstm_s.patience} x "
+        f"{lstm_s.eval_every} steps), the same budget for every N."
+    )
+    return StageResult(
+        name="data_efficiency", title=TITLE, text=text,
+        tables={"data_efficiency": table, "data_efficiency_summary": summary, "data_efficiency_runs": long},
+        figures=[(fig, f"ADE/FDE at {s.horizon:g} s of CLiFF-LHMP and the LSTM against the number of training "
+                       "tracks; shading: one std over draws; dashed: CVM")],
+        claims=cl,
+        numbers={"summary": summary.to_dict(orient="records")},
+        inline=("data_efficiency",),
+    )
+
+
+def main(argv: list[str] | None = None) -> int:
+    common.script_main(run, __doc__.splitlines()[0], argv)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
