@@ -149,7 +149,6 @@ def _load_atc(ctx: Context, root: Path) -> Data:
 
 def _load_synthetic(ctx: Context, looked_for: str) -> Data:
     from bayes_cliff import synthetic
-    from bayes_cliff.readers import Background
 
     s = ctx.settings
     scene = synthetic.simulate(s.synthetic_people, key(s.seed, "synthetic"), hz=1.0 / s.dt)
@@ -160,8 +159,7 @@ def _load_synthetic(ctx: Context, looked_for: str) -> Data:
     test = tracks.select(np.sort(ids[perm[:n_test]]))
     train = tracks.select(np.sort(ids[perm[n_test:]]))
     long_train, pool, long_test = _pool_and_test(train, test, s, "test-limit")
-    # the synthetic occupancy image has row 0 at the lowest y; Background's convention is row 0 at the top
-    background = Background(np.flipud(scene.background.image), tuple(scene.background.extent))
+    background = scene.background  # row 0 at the top, like every Background
     info = {
         "synthetic": True,
         "looked_for": looked_for,

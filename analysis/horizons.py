@@ -108,8 +108,9 @@ def run(ctx: Context) -> StageResult:
     return StageResult(
         name="horizons", title=TITLE, text=text,
         tables={"horizons": pretty(summary), "horizons_summary": summary, "horizons_sensitivity": spread},
-        figures=[(fig, "ADE/FDE of CLiFF-LHMP against the prediction horizon for three training-set sizes; "
-                       "shading: one std over draws; dashed: CVM")],
+        figures=[(fig, "ADE/FDE of CLiFF-LHMP against the prediction horizon for N = "
+                       f"{', '.join(map(str, s.horizon_sizes))} training tracks; shading: one std over draws; "
+                       "dashed: CVM")],
         claims=claims,
         numbers={"sensitivity": spread.to_dict(orient="records")},
         inline=("horizons", "horizons_sensitivity"),

@@ -626,11 +626,16 @@ def write_report(out: str | Path, settings: PaperSettings, data_info: Mapping[st
     out = Path(out)
     lines: list[str] = []
     kind = "quick (smoke-test size)" if settings.quick_run else "full"
+    history = read_history(out)
+    longest = ""
+    if len(history) > 1:
+        longest = (f" (it reused cached results; the longest run into this folder took "
+                   f"{history['total [min]'].max():.1f} min, see the run history below)")
     lines += [
         "# CLiFF-LHMP with bayes-cliff: data efficiency of maps of dynamics",
         "",
         f"Generated {datetime.now(UTC).strftime('%Y-%m-%d %H:%M UTC')} by `{command or 'bayes-cliff paper'}` "
-        f"({kind} run), total wall time **{_fmt_s(total_s)}**.",
+        f"({kind} run), total wall time **{_fmt_s(total_s)}**{longest}.",
         "Reproduces the evaluation of *A Data-Efficient Approach for Long-Term Human Motion Prediction Using Maps "
         "of Dynamics* (CLiFF-LHMP): ADE/FDE against the number of training tracks for CLiFF-LHMP, an LSTM and "
         "constant velocity (CVM), errors against the prediction horizon, KL divergence between maps built from "
@@ -672,7 +677,6 @@ def write_report(out: str | Path, settings: PaperSettings, data_info: Mapping[st
     lines += [f"Data loading took {load_s:.1f} s. Wall times are on this machine (2 cores shared with other jobs, "
               "so under load). A stage whose results were cached only reloads them; the last column is what "
               "those results cost when they were computed (0 where an older cache did not record it).", ""]
-    history = read_history(out)
     if len(history) > 1:
         lines += ["Runs into this folder (newest last):", "", markdown_table(history, floatfmt=".1f"), ""]
 
