@@ -167,12 +167,13 @@ def test_posterior_mean_map_is_a_point_map(fitted):
 
 
 @pytest.fixture(scope="module")
-def nuts(problem):
+def nuts(problem):  # about 15 s with a warm compilation cache, 40 s cold
     cells, init, _, _ = problem
     return fit_nuts(cells, [1], PRIORS, jax.random.key(3), num_warmup=200, num_samples=200, num_chains=2, init=init,
                     chain_method="vectorized")
 
 
+@pytest.mark.slow
 def test_nuts_datatree_and_diagnostics(nuts, fitted):
     dt = nuts
     post = dt["posterior"]
