@@ -114,6 +114,18 @@ class CliffMap:
         weights = weights / jnp.maximum(weights.sum(-1, keepdims=True), 1e-30)
         return dataclasses.replace(self, weights=weights, means=means, covs=self.covs.mean(0), mask=self.mask[0])
 
+    def to_datatree(self):
+        """Posterior maps as an ArviZ ``xarray.DataTree`` (group ``posterior``, dims chain, draw, cell, component).
+
+        Headings are unwrapped to within ±π of their circular mean so that ``az.summary``, ESS and R-hat are
+        right; take ``mod 2π`` for values in [0, 2π). Point maps: use :func:`to_dataset`.
+        """
+        if self.n_draws is None:
+            raise ValueError("to_datatree() needs a posterior map (engine='svi'); use cliffmap.to_dataset() here")
+        from .svi import posterior_datatree
+
+        return posterior_datatree(self)
+
     # ---------------------------------------------------------------- densities
     def mixture(self):
         """The SWGMM of every location as one batched NumPyro ``MixtureSameFamily`` (batch ``([D,] L)``)."""

@@ -63,6 +63,22 @@ def test_netcdf_round_trip_point_and_posterior(tmp_path):
     np.testing.assert_array_equal(np.asarray(back.draw(1).means), np.asarray(post.means[1]))
 
 
+def test_posterior_map_to_arviz_datatree():
+    import arviz as az
+
+    m = cm.read_csv(MAPS / "two_locations.csv")
+    rng = np.random.default_rng(0)
+    means = jnp.stack([m.means.at[..., 1].add(0.01 * rng.normal()) for _ in range(6)])
+    post = dataclasses.replace(m, weights=jnp.stack([m.weights] * 6), means=means,
+                               covs=jnp.stack([m.covs] * 6), mask=jnp.stack([m.mask] * 6))
+    dt = post.to_datatree()
+    assert {"chain", "draw", "cell", "component"} <= set(dt["posterior"].dims)
+    assert dt["posterior"].sizes["draw"] * dt["posterior"].sizes["chain"] == 6
+    assert len(az.summary(dt, kind="stats")) > 0
+    with pytest.raises(ValueError):
+        m.to_datatree()
+
+
 def test_posterior_mean_is_circular_across_the_seam():
     m = cm.read_csv(MAPS / "two_locations.csv")
     means = jnp.stack([m.means.at[0, 0, 0].set(0.1), m.means.at[0, 0, 0].set(2 * np.pi - 0.1)])
