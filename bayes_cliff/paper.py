@@ -226,7 +226,8 @@ def _save_frame(value: pd.DataFrame, path):
         value.reset_index(drop=True).to_parquet(tmp, index=False)
 
 
-def _save_dataset(value, path):
+def _save_netcdf(value, path):
+    """An xarray Dataset or DataTree (both have ``to_netcdf``), atomically."""
     with atomic_path(path) as tmp:
         value.to_netcdf(tmp, engine="h5netcdf")
 
@@ -236,11 +237,6 @@ def _load_dataset(path):
 
     with xr.open_dataset(path, engine="h5netcdf") as ds:
         return ds.load()
-
-
-def _save_datatree(value, path):
-    with atomic_path(path) as tmp:
-        value.to_netcdf(tmp, engine="h5netcdf")
 
 
 def _load_datatree(path):
@@ -278,8 +274,8 @@ def _load_lstm(path):
 KINDS: dict[str, tuple[str, Callable, Callable]] = {
     "json": (".json", _save_json, _load_json),
     "frame": (".parquet", _save_frame, pd.read_parquet),
-    "dataset": (".nc", _save_dataset, _load_dataset),
-    "datatree": (".nc", _save_datatree, _load_datatree),
+    "dataset": (".nc", _save_netcdf, _load_dataset),
+    "datatree": (".nc", _save_netcdf, _load_datatree),
     "map": (".nc", _save_map, _load_map),
     "lstm": (".npz", _save_lstm, _load_lstm),
 }
