@@ -18,6 +18,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pandas as pd
 
 from .cliffmap import CliffMap
 from .distributions import swgmm
@@ -32,14 +33,11 @@ def match_cells(p: CliffMap, q: CliffMap, tol: float | None = None):
     if len(cp) == 0 or len(cq) == 0:
         return (np.zeros(0, int), np.zeros(0, int), np.arange(len(cp)), np.arange(len(cq)))
     step = max(tol * 2, 1e-9)
-    keys_q = {tuple(k): i for i, k in enumerate(np.round(cq / step).astype(np.int64))}
-    both_p, both_q = [], []
-    for i, k in enumerate(np.round(cp / step).astype(np.int64)):
-        j = keys_q.get(tuple(k))
-        if j is not None and np.abs(cp[i] - cq[j]).max() <= tol:
-            both_p.append(i)
-            both_q.append(j)
-    both_p, both_q = np.asarray(both_p, int), np.asarray(both_q, int)
+    kp, kq = (pd.DataFrame(np.round(c / step).astype(np.int64), columns=["kx", "ky"]) for c in (cp, cq))
+    pairs = kp.reset_index(names="ip").merge(kq.reset_index(names="iq"), on=["kx", "ky"]).sort_values("ip")
+    both_p, both_q = pairs["ip"].to_numpy(int), pairs["iq"].to_numpy(int)
+    close = np.abs(cp[both_p] - cq[both_q]).max(1) <= tol
+    both_p, both_q = both_p[close], both_q[close]
     only_p = np.setdiff1d(np.arange(len(cp)), both_p)
     only_q = np.setdiff1d(np.arange(len(cq)), both_q)
     return both_p, both_q, only_p, only_q
