@@ -1,7 +1,7 @@
 """Shared helpers of the analysis scripts: data (ATC, or the synthetic scene when absent), nested draws, cached
 maps / LSTMs / metrics, figure style, and the ``main()`` every script shares.
 
-Every expensive result goes through ``ctx.cache`` (see :mod:`bayes_cliff.paper`), keyed by the settings it
+Every expensive result goes through ``ctx.cache`` (see :mod:`analysis.runner`), keyed by the settings it
 depends on, so the stages share work: the horizon study reuses the sweep's metrics, the KL study its maps.
 
 Draws are *nested*: for repetition r a permutation of the training pool is drawn once
@@ -26,7 +26,7 @@ import jax
 import numpy as np
 import pandas as pd
 
-from bayes_cliff.paper import Context, PaperSettings, StageResult, fingerprint, make_context, write_tables
+from analysis.runner import Context, PaperSettings, StageResult, fingerprint, make_context, write_tables
 
 #: colours of the methods in every figure (the paper's: CLiFF-LHMP blue, LSTM orange)
 COLORS = {"cliff": "#1f6fb4", "lstm": "#f28e1c", "cvm": "#7f7f7f", "observed": "#2ca02c", "truth": "#d62728",
@@ -84,19 +84,19 @@ def _say(message: str) -> None:
 
 
 def load_data(ctx: Context) -> Data:
-    """ATC from ``ctx.data_dir`` (default ``bayes_cliff.paths.shared_data_dir()``), else the synthetic scene."""
-    from bayes_cliff.paths import shared_data_dir
+    """ATC from ``ctx.data_dir`` (default ``bayes_cliff.data.paths.shared_data_dir()``), else the synthetic scene."""
+    from bayes_cliff.data.paths import shared_data_dir
 
     root = Path(ctx.data_dir) if ctx.data_dir is not None else shared_data_dir()
     if sorted(root.glob(ATC_TRAIN)) and sorted(root.glob(ATC_TEST)):
         return _load_atc(ctx, root)
     _say(f"paper: ATC data not found under {root} (looked for {ATC_TRAIN}); falling back to the built-in "
-         "synthetic scene (bayes_cliff.synthetic.simulate): the numbers will not be ATC's")
+         "synthetic scene (bayes_cliff.data.synthetic.simulate): the numbers will not be ATC's")
     return _load_synthetic(ctx, looked_for=str(root / ATC_TRAIN))
 
 
 def _pool_and_test(train, test, s: PaperSettings, seed_tag: str):
-    from bayes_cliff import lstm
+    from bayes_cliff.predict import lstm
 
     long_train = train.min_duration(s.min_duration)
     pool = lstm.training_candidates(long_train, s.lstm_settings())
@@ -113,7 +113,7 @@ def _pool_and_test(train, test, s: PaperSettings, seed_tag: str):
 
 
 def _load_atc(ctx: Context, root: Path) -> Data:
-    from bayes_cliff.readers import read, read_background
+    from bayes_cliff.data.readers import read, read_background
 
     s = ctx.settings
     train = read(str(root / ATC_TRAIN), format="atc-1hz")
@@ -148,7 +148,7 @@ def _load_atc(ctx: Context, root: Path) -> Data:
 
 
 def _load_synthetic(ctx: Context, looked_for: str) -> Data:
-    from bayes_cliff import synthetic
+    from bayes_cliff.data import synthetic
 
     s = ctx.settings
     scene = synthetic.simulate(s.synthetic_people, key(s.seed, "synthetic"), hz=1.0 / s.dt)
@@ -210,7 +210,7 @@ def _base(ctx: Context) -> dict[str, Any]:
 
 
 def map_settings(ctx: Context, n: int, repetition: int, engine: str | None = None, **extra) -> dict[str, Any]:
-    from bayes_cliff.priors import Priors
+    from bayes_cliff.maps.priors import Priors
 
     s = ctx.settings
     return {**_base(ctx), "what": "map", "n": int(n), "repetition": int(repetition), "engine": engine or s.engine,
@@ -239,8 +239,8 @@ def lstm_settings_dict(ctx: Context, n: int, repetition: int) -> dict[str, Any]:
 
 
 def train_lstm(ctx: Context, n: int, repetition: int):
-    """The LSTM trained on the same nested draw as the map, cached (``bayes_cliff.lstm.TrainedLSTM``)."""
-    from bayes_cliff import lstm
+    """The LSTM trained on the same nested draw as the map, cached (``bayes_cliff.predict.lstm.TrainedLSTM``)."""
+    from bayes_cliff.predict import lstm
 
     s = ctx.settings
 

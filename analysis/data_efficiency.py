@@ -19,8 +19,8 @@ import pandas as pd
 if __package__ in (None, ""):  # run as a file: make `analysis` importable
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from analysis import common  # noqa: E402
-from bayes_cliff.paper import Context, StageResult  # noqa: E402
+from analysis import common
+from analysis.runner import Context, StageResult
 
 METRICS = ["ade_mean", "fde_mean", "ade_min5", "fde_min5", "n_people", "alive_share"]
 TITLE = "Data efficiency: error at the longest horizon against the number of training tracks"

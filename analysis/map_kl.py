@@ -2,7 +2,7 @@
 
 For the pairs (1000, 100), (200, 100), (600, 500), (1000, 900) and every repetition, the smaller training set is
 a prefix of the larger one (nested draws), and KL(p || q) per cell is estimated by Monte Carlo with exact
-semi-wrapped densities (:func:`bayes_cliff.kl.kl_divergence`; p = the map from more data). Heatmaps (first draw,
+semi-wrapped densities (:func:`bayes_cliff.maps.kl.kl_divergence`; p = the map from more data). Heatmaps (first draw,
 one colour scale for all panels) over the ATC background, and the mean KL over shared cells per pair with its
 spread over draws.
 
@@ -12,23 +12,19 @@ spread over draws.
 from __future__ import annotations
 
 import sys
-from pathlib import Path
 
 import numpy as np
 import pandas as pd
 
-if __package__ in (None, ""):
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from analysis import common  # noqa: E402
-from bayes_cliff.paper import Context, StageResult  # noqa: E402
+from analysis import common
+from analysis.runner import Context, StageResult
 
 TITLE = "How much a map changes with more data: KL divergence between maps"
 
 
 def kl_pair(ctx: Context, n_p: int, n_q: int, repetition: int):
     """Per-cell KL dataset of map(n_p) vs map(n_q) of one repetition (nested draws), cached."""
-    from bayes_cliff.kl import kl_divergence
+    from bayes_cliff.maps.kl import kl_divergence
 
     s = ctx.settings
     settings = {"what": "kl", "p": common.map_settings(ctx, n_p, repetition),
@@ -79,7 +75,7 @@ def pretty(summary: pd.DataFrame) -> pd.DataFrame:
 
 
 def figure(datasets: list[tuple[int, int, object]], ctx: Context) -> str:
-    from bayes_cliff.kl import heatmap
+    from bayes_cliff.maps.kl import heatmap
 
     plt = common.style()
     background = ctx.data.background

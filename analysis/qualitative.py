@@ -13,16 +13,12 @@ from __future__ import annotations
 
 import sys
 import warnings
-from pathlib import Path
 
 import numpy as np
 import pandas as pd
 
-if __package__ in (None, ""):
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from analysis import common  # noqa: E402
-from bayes_cliff.paper import Context, StageResult  # noqa: E402
+from analysis import common
+from analysis.runner import Context, StageResult
 
 TITLE = "Qualitative examples"
 

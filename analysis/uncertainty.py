@@ -3,8 +3,8 @@
 For each N in ``uncertainty_sizes`` (default 100 = scarce and 1000 = plenty) and a few nested draws:
 
 1. *Posterior map.* SVI over every cell at once (NumPyro, initialised from the EM map,
-   :func:`bayes_cliff.svi.fit_svi`), ``svi_draws`` posterior draws. ArviZ summary (``az.summary`` on
-   :func:`bayes_cliff.svi.posterior_datatree`, headings centred so that the summary is the circular one) of the
+   :func:`bayes_cliff.maps.svi.fit_svi`), ``svi_draws`` posterior draws. ArviZ summary (``az.summary`` on
+   :func:`bayes_cliff.maps.svi.posterior_datatree`, headings centred so that the summary is the circular one) of the
    busiest cells, plus circular mean / circular std of every cell's headings.
 2. *NUTS* on a handful of cells (chains started at the EM map): R-hat, bulk and tail ESS, and the posterior
    sd NUTS gives next to SVI's (mean-field SVI tends to be over-confident).
@@ -26,16 +26,12 @@ import dataclasses
 import sys
 import textwrap
 import warnings
-from pathlib import Path
 
 import numpy as np
 import pandas as pd
 
-if __package__ in (None, ""):
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from analysis import common  # noqa: E402
-from bayes_cliff.paper import Context, StageResult  # noqa: E402
+from analysis import common
+from analysis.runner import Context, StageResult
 
 TITLE = "Uncertainty: the Bayesian map, its diagnostics, and calibrated predictions"
 LEVELS = np.round(np.arange(0.1, 0.91, 0.1), 2)
@@ -48,9 +44,9 @@ METHOD_COLORS = {"em": "#1f6fb4", "svi_mean": "#9ecae1", "svi_pp": "#6a3d9a"}
 
 
 def cells_for(ctx: Context, n: int, repetition: int, cmap):
-    """The gathered cells of the draw (``bayes_cliff.fitting.cells_of``), in the order of the map's locations (EM
+    """The gathered cells of the draw (``bayes_cliff.maps.fit.cells_of``), in the order of the map's locations (EM
     drops a cell now and then; SVI and NUTS need one cell per location)."""
-    from bayes_cliff.fitting import GridSettings, cells_of
+    from bayes_cliff.maps.fit import GridSettings, cells_of
 
     s = ctx.settings
     with warnings.catch_warnings():
@@ -63,14 +59,14 @@ def cells_for(ctx: Context, n: int, repetition: int, cmap):
     take = np.asarray(take)
     if (take < 0).any():
         raise RuntimeError(f"{int((take < 0).sum())} map location(s) have no gathered cell (grid settings differ "
-                           "between the cached map and bayes_cliff.fitting.cells_of)")
+                           "between the cached map and bayes_cliff.maps.fit.cells_of)")
     return cells.take(take)
 
 
 def posterior_map(ctx: Context, n: int, repetition: int):
     """SVI posterior map (draw axis) of the nested draw (n, r), initialised from its EM map; cached."""
-    from bayes_cliff import svi
-    from bayes_cliff.priors import Priors
+    from bayes_cliff.maps import svi
+    from bayes_cliff.maps.priors import Priors
 
     s = ctx.settings
     settings = common.map_settings(ctx, n, repetition, engine="svi", steps=s.svi_steps, draws=s.svi_draws)
@@ -110,7 +106,7 @@ def arviz_summary(post, cells: np.ndarray) -> pd.DataFrame:
     """``az.summary`` of the posterior map on the given cells (headings centred, i.e. circular)."""
     import arviz as az
 
-    from bayes_cliff.svi import posterior_datatree
+    from bayes_cliff.maps.svi import posterior_datatree
 
     dt = posterior_datatree(post)
     sub = dt["posterior"].to_dataset().isel(cell=np.asarray(cells))
@@ -145,8 +141,8 @@ def pick_nuts_cells(cmap, k: int) -> np.ndarray:
 
 def nuts_diagnostics(ctx: Context, n: int, repetition: int, post) -> tuple[pd.DataFrame, pd.DataFrame]:
     """R-hat / ESS of NUTS on a handful of cells, and NUTS vs SVI posterior sd of the component means; cached."""
-    from bayes_cliff import svi
-    from bayes_cliff.priors import Priors
+    from bayes_cliff.maps import svi
+    from bayes_cliff.maps.priors import Priors
 
     s = ctx.settings
     settings = {**common.map_settings(ctx, n, repetition), "what": "nuts", "cells": s.nuts_cells,
@@ -213,7 +209,7 @@ def predictive_logpdf(cmap, cell: np.ndarray, values: np.ndarray, chunk: int = 8
     import jax
     import jax.numpy as jnp
 
-    from bayes_cliff.distributions import swgmm
+    from bayes_cliff.maps.distributions import swgmm
 
     w, m, c, k = _draw_params(cmap)
     n_draws = w.shape[0]
@@ -245,7 +241,7 @@ def predictive_samples(cmap, cells: np.ndarray, n: int, key) -> np.ndarray:
 
     w, m, c, k = _draw_params(cmap)
     n_draws = w.shape[0]
-    from bayes_cliff.distributions import swgmm
+    from bayes_cliff.maps.distributions import swgmm
 
     per = -(-n // n_draws)
     keys = jax.random.split(key, n_draws)

@@ -19,22 +19,22 @@ __version__ = "0.1.0"
 
 #: public name -> (module, attribute or None for the module itself)
 _EXPORTS = {
-    "read": ("readers", "read"),
-    "read_background": ("readers", "read_background"),
-    "Trajectories": ("trajectories", "Trajectories"),
-    "CliffMap": ("cliffmap", "CliffMap"),
-    "read_map": ("cliffmap", "read"),
-    "write_map": ("cliffmap", "write"),
-    "fit": ("fitting", "fit"),
-    "predict": ("lhmp", "predict"),
-    "evaluate": ("metrics", "evaluate"),
-    "Predictions": ("predictions", "Predictions"),
-    "kl_divergence": ("kl", "kl_divergence"),
-    "Priors": ("priors", "Priors"),
-    "SemiWrappedNormal": ("distributions", "SemiWrappedNormal"),
+    "read": ("data.readers", "read"),
+    "read_background": ("data.readers", "read_background"),
+    "Trajectories": ("data.trajectories", "Trajectories"),
+    "CliffMap": ("maps.cliffmap", "CliffMap"),
+    "read_map": ("maps.cliffmap", "read"),
+    "write_map": ("maps.cliffmap", "write"),
+    "fit": ("maps.fit", "fit"),
+    "predict": ("predict.methods", "predict"),
+    "evaluate": ("evaluate.metrics", "evaluate"),
+    "Predictions": ("predict.predictions", "Predictions"),
+    "kl_divergence": ("maps.kl", "kl_divergence"),
+    "Priors": ("maps.priors", "Priors"),
+    "SemiWrappedNormal": ("maps.distributions", "SemiWrappedNormal"),
     "plot": ("plot", None),
-    "synthetic": ("synthetic", None),
-    "lstm": ("lstm", None),
+    "synthetic": ("data.synthetic", None),
+    "lstm": ("predict.lstm", None),
 }
 
 __all__ = sorted(_EXPORTS) + ["__version__"]

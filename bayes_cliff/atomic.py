@@ -8,7 +8,7 @@ import os
 import tempfile
 from pathlib import Path
 
-from .errors import InputError
+from bayes_cliff.errors import InputError
 
 #: OSError numbers that are the user's to fix (a read-only or full disk, no permission): one line, not a traceback
 _USER_ERRNOS = {errno.ENOSPC, errno.EDQUOT, errno.EROFS, errno.EACCES, errno.EPERM, errno.ENOTDIR, errno.EISDIR,

@@ -12,7 +12,7 @@ import tomllib
 from pathlib import Path
 from typing import Any
 
-from .errors import InputError
+from bayes_cliff.errors import InputError
 
 
 def load(path: str | Path | None) -> dict[str, dict[str, Any]]:

@@ -1,5 +1,5 @@
-"""EM speed and memory: the vectorised :func:`bayes_cliff.em.fit_em` against the per-cell NumPy reference loop
-:func:`bayes_cliff.em.fit_em_loop` (same math, same initialisation), on the full ATC training map.
+"""EM speed and memory: the vectorised :func:`bayes_cliff.maps.em.fit_em` against the per-cell NumPy reference loop
+:func:`bayes_cliff.maps.em.fit_em_loop` (same math, same initialisation), on the full ATC training map.
 
     python benchmarks/bench_em.py                 # ATC train files, 1 m grid, the whole loop (a few minutes)
     python benchmarks/bench_em.py --loop-cells 200  # the loop on 200 random cells only, EM on the same cells too
@@ -15,7 +15,6 @@ import os
 import resource
 import sys
 import time
-from pathlib import Path
 
 
 def _rss_mb() -> float:
@@ -34,7 +33,7 @@ class _Timer:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from bayes_cliff.paths import shared_data_dir
+    from bayes_cliff.data.paths import shared_data_dir
 
     default = str(shared_data_dir() / "atc" / "atc-1024-*_train.csv")
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -51,11 +50,11 @@ def main(argv: list[str] | None = None) -> int:
     jax.config.update("jax_enable_compilation_cache", False)  # pay the compilation in the first call
     import numpy as np
 
-    from bayes_cliff.em import fit_em, fit_em_loop
+    from bayes_cliff.data.readers import read
     from bayes_cliff.errors import BayesCliffError
-    from bayes_cliff.fitting import GridSettings, cells_of
-    from bayes_cliff.priors import Priors
-    from bayes_cliff.readers import read
+    from bayes_cliff.maps.em import fit_em, fit_em_loop
+    from bayes_cliff.maps.fit import GridSettings, cells_of
+    from bayes_cliff.maps.priors import Priors
 
     load = os.getloadavg()
     print(f"machine: {os.cpu_count()} cores, load average {load[0]:.1f} / {load[1]:.1f} / {load[2]:.1f} "
@@ -130,5 +129,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
     sys.exit(main())

@@ -29,8 +29,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from bayes_cliff import lstm
-from bayes_cliff.paths import shared_data_dir
+from bayes_cliff.data.paths import shared_data_dir
+from bayes_cliff.predict import lstm
 
 HORIZONS = (10, 20, 30, 40, 50, 60)
 
@@ -106,7 +106,7 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
 
     from bayes_cliff import config
-    from bayes_cliff.readers import read
+    from bayes_cliff.data.readers import read
 
     data = shared_data_dir() / "atc"
     if not data.is_dir():

@@ -37,7 +37,7 @@ def main(argv=None):
     import numpy as np
 
     import bayes_cliff as bc
-    from bayes_cliff.paths import shared_data_dir
+    from bayes_cliff.data.paths import shared_data_dir
 
     rows = []
     key = jax.random.key(args.seed)
@@ -61,7 +61,7 @@ def main(argv=None):
     cmap = _timed("fit EM (grid + EM)", lambda: bc.fit(train, resolution=1.0, engine="em", key=key, progress=False),
                   rows)
     print(f"map: {cmap.n_locations} locations, {cmap.n_active_components()} components")
-    from bayes_cliff.fitting import score
+    from bayes_cliff.maps.fit import score
 
     s = _timed("score held-out obs", lambda: score(cmap, test), rows)
     print(f"score: loglik_mean {s['loglik_mean']:.3f} nats over {s['n_obs']} observations")

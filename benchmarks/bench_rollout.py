@@ -6,8 +6,8 @@ Prints the input sizes, then:
 - compile time (trace + lower + XLA compile, wall and CPU) of the batched rollout (CLiFF and CVM);
 - run time after compilation and particle-steps per second (particles = people × samples) for the ATC test set
   (212 tracks >= 60 s, 20 samples, 61 steps) and for a larger batch (the same people tiled to 4,096);
-- the same rollout as a plain Python loop (:func:`bayes_cliff.rollout.rollout_loop`, one particle and one step at a
-  time) on a few people, and the ratio of the two per particle-step;
+- the same rollout as a plain Python loop (:func:`bayes_cliff.predict.rollout.rollout_loop`, one particle and one
+  step at a time) on a few people, and the ratio of the two per particle-step;
 - the wall time of the whole ``bayes-cliff predict`` process on the ~900 ``_test`` tracks of at least 15 s
   (``--preset atc-paper --min-duration 15``: reading, selection, compilation, rollouts, Parquet).
 
@@ -49,12 +49,12 @@ def main(argv=None) -> int:
     parser.add_argument("--no-cli", action="store_true", help="skip the bayes-cliff predict process timing")
     args = parser.parse_args(argv)
 
-    from bayes_cliff.cliffmap import read_csv
+    from bayes_cliff.data.paths import shared_data_dir
+    from bayes_cliff.data.readers import read
     from bayes_cliff.errors import DataWarning
-    from bayes_cliff.lhmp import MODES, resolve_settings, select_people, start_states
-    from bayes_cliff.paths import shared_data_dir
-    from bayes_cliff.readers import read
-    from bayes_cliff.rollout import prepare_map, rollout, rollout_loop
+    from bayes_cliff.maps.cliffmap import read_csv
+    from bayes_cliff.predict.methods import MODES, resolve_settings, select_people, start_states
+    from bayes_cliff.predict.rollout import prepare_map, rollout, rollout_loop
 
     data = shared_data_dir() / "atc"
     map_file, test_glob = data / "atc-20121024-cliff.csv", str(data / "atc-1024-*_test.csv")
@@ -126,7 +126,7 @@ def main(argv=None) -> int:
     if not args.no_cli:
         with tempfile.TemporaryDirectory() as tmp:
             out = Path(tmp) / "pred.parquet"
-            cmd = [sys.executable, "-m", "bayes_cliff.cli", "predict", "--map", str(map_file), "--data", test_glob,
+            cmd = [sys.executable, "-m", "bayes_cliff.cli.main", "predict", "--map", str(map_file), "--data", test_glob,
                    "--format", "atc-1hz", "--out", str(out), "--preset", "atc-paper", "--min-duration", "15"]
             env = {**os.environ, "JAX_COMPILATION_CACHE_DIR": ""}  # a cold process: no persistent cache
             env.pop("JAX_COMPILATION_CACHE_DIR")

@@ -14,7 +14,7 @@ import pytest  # noqa: E402
 jax.config.update("jax_compilation_cache_dir", os.environ["JAX_COMPILATION_CACHE_DIR"])
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
 
-from bayes_cliff.paths import shared_data_dir  # noqa: E402
+from bayes_cliff.data.paths import shared_data_dir  # noqa: E402
 
 DATA = shared_data_dir()
 

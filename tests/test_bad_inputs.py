@@ -22,10 +22,10 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from bayes_cliff import cli
-from bayes_cliff.cliffmap import read as read_map
+from bayes_cliff.cli import main as cli
 from bayes_cliff.errors import DataWarning
-from bayes_cliff.predictions import Predictions
+from bayes_cliff.maps.cliffmap import read as read_map
+from bayes_cliff.predict.predictions import Predictions
 
 HERE = Path(__file__).parent
 BAD = HERE / "data" / "bad"
@@ -318,7 +318,7 @@ L_PAD, K_PAD, N_DRAWS = 256, 2, 1024
 
 @jax.jit
 def _draw_and_score(weights, means, covs, mask, idx, key):
-    from bayes_cliff.distributions import swgmm
+    from bayes_cliff.maps.distributions import swgmm
 
     mix = swgmm(weights[idx], means[idx], covs[idx], mask[idx])
     v = mix.sample(key)
@@ -356,7 +356,7 @@ def test_near_singular_float32_covariances_stay_finite():
     """A repaired covariance that is positive definite in float64 but not in float32 (eigenvalues up to 30 beside
     1e-9 .. 1e-5, θ and ρ correlated) gave NaN log-densities (jnp.linalg.cholesky) and a ValueError when sampling,
     before distributions.cholesky_2x2."""
-    from bayes_cliff.cliffmap import CliffMap
+    from bayes_cliff.maps.cliffmap import CliffMap
 
     rng = np.random.default_rng(0)
     rows = []

@@ -11,8 +11,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from bayes_cliff import cliffmap as cm
 from bayes_cliff.errors import DataWarning, InputError
+from bayes_cliff.maps import cliffmap as cm
 
 from .conftest import need
 

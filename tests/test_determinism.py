@@ -24,8 +24,9 @@ import jax
 import numpy as np
 import pytest
 
-from bayes_cliff import cli, lstm
-from bayes_cliff.predictions import Predictions
+from bayes_cliff.cli import main as cli
+from bayes_cliff.predict import lstm
+from bayes_cliff.predict.predictions import Predictions
 
 from .conftest import need
 
@@ -98,7 +99,7 @@ class _Renames(dict):
 @pytest.fixture(scope="module")
 def pipeline(tmp_path_factory):
     """The synthetic pipeline twice in-process (runs a and b), os.replace watched."""
-    from bayes_cliff import synthetic
+    from bayes_cliff.data import synthetic
 
     root = tmp_path_factory.mktemp("determinism")
     scene = synthetic.simulate(40, jax.random.key(11))
@@ -132,7 +133,7 @@ def test_a_fresh_interpreter_with_another_hash_seed_gives_the_same_bytes(pipelin
     """Set and dict orders of strings change with PYTHONHASHSEED; JAX's caches are per process."""
     tracks, root, _ = pipeline
     commands = _pipeline(tracks, tmp_path)[:2]
-    script = "from bayes_cliff.cli import main\n" + "".join(f"assert main({argv!r}) == 0\n" for argv in commands)
+    script = "from bayes_cliff.cli.main import main\n" + "".join(f"assert main({argv!r}) == 0\n" for argv in commands)
     env = {**os.environ, "PYTHONHASHSEED": "12345", "JAX_PLATFORMS": "cpu"}
     proc = subprocess.run([sys.executable, "-c", script], cwd=REPO, env=env, capture_output=True, text=True,
                           timeout=300)

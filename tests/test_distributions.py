@@ -9,7 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from bayes_cliff.distributions import SemiWrappedNormal, swgmm, wrap_angle, wrap_positive
+from bayes_cliff.maps.distributions import SemiWrappedNormal, swgmm, wrap_angle, wrap_positive
 
 TWO_PI = 2 * np.pi
 #: RBG keys: the same statistics as threefry, but far cheaper to compile on CPU (test time)

@@ -12,8 +12,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from bayes_cliff.cliffmap import COV_FLOOR
-from bayes_cliff.em import (
+from bayes_cliff.errors import DataWarning, SettingsError
+from bayes_cliff.maps.cells import gather_cells, pack_rows
+from bayes_cliff.maps.cliffmap import COV_FLOOR
+from bayes_cliff.maps.em import (
     EMParams,
     PriorArrays,
     SuffStats,
@@ -25,9 +27,7 @@ from bayes_cliff.em import (
     m_step,
     sufficient_stats,
 )
-from bayes_cliff.errors import DataWarning, SettingsError
-from bayes_cliff.grid import gather_cells, pack_rows
-from bayes_cliff.priors import Priors
+from bayes_cliff.maps.priors import Priors
 
 TWO_PI = 2 * np.pi
 PRIORS = Priors(n_components=2)
@@ -172,7 +172,7 @@ def test_stats_of_two_halves_add_up(cells, fitted):
 
 def test_em_objective_is_the_models_log_joint(cells, fitted):
     """EM's log posterior and the NumPyro model's log_joint differ by a constant per cell (same priors)."""
-    model = pytest.importorskip("bayes_cliff.model")
+    model = pytest.importorskip("bayes_cliff.maps.model")
     cmap, _ = fitted
     padded = cells.padded()
     fit_p = EMParams(cmap.weights, cmap.means, cmap.covs, cmap.mask)

@@ -10,13 +10,13 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from bayes_cliff import cli
-from bayes_cliff.cliffmap import CliffMap
-from bayes_cliff.cliffmap import read as read_map
+from bayes_cliff.cli import main as cli
+from bayes_cliff.data.readers import read
 from bayes_cliff.errors import SettingsError
-from bayes_cliff.fitting import FitSettings, GridSettings, Settings, fit, score, settings
-from bayes_cliff.priors import Priors
-from bayes_cliff.readers import read
+from bayes_cliff.maps.cliffmap import CliffMap
+from bayes_cliff.maps.cliffmap import read as read_map
+from bayes_cliff.maps.fit import FitSettings, GridSettings, Settings, fit, score, settings
+from bayes_cliff.maps.priors import Priors
 
 
 def _tracks(path, seed, n_people=24, standing=False):
@@ -146,7 +146,7 @@ def test_bad_model_file(data, tmp_path, capsys):
 def test_default_model_file_is_the_defaults():
     from pathlib import Path
 
-    from bayes_cliff.paths import shared_data_dir  # noqa: F401  (import check only)
+    from bayes_cliff.data.paths import shared_data_dir  # noqa: F401  (import check only)
 
     toml = Path(__file__).resolve().parents[1] / "models" / "default.toml"
     assert settings(str(toml)) == Settings(GridSettings(), Priors(), FitSettings())
@@ -165,7 +165,7 @@ def test_fit_api_options(data):
 
 
 def test_svi_engine_wiring(data, monkeypatch):
-    import bayes_cliff.svi as svi
+    import bayes_cliff.maps.svi as svi
 
     tr = read(str(data["train"]), "csv")
     seen = {}
@@ -179,6 +179,6 @@ def test_svi_engine_wiring(data, monkeypatch):
     assert isinstance(seen["init"], CliffMap) and out is seen["init"]
     assert seen["cells"].n_cells == seen["init"].n_locations
     assert seen["priors"] == Priors() and seen["kw"]["steps"] == 7 and seen["kw"]["num_draws"] == 100
-    monkeypatch.setitem(sys.modules, "bayes_cliff.svi", None)  # as if svi.py were missing
+    monkeypatch.setitem(sys.modules, "bayes_cliff.maps.svi", None)  # as if svi.py were missing
     with pytest.raises(SettingsError, match="SVI engine is not installed"):
         fit(tr, engine="svi", key=jax.random.key(0), progress=False)

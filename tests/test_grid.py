@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from bayes_cliff.errors import DataWarning, SettingsError
-from bayes_cliff.grid import (
+from bayes_cliff.maps.cells import (
     CellObservations,
     RaggedCells,
     gather_cells,

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from bayes_cliff import cli
+from bayes_cliff.cli import main as cli
 
 from .conftest import need
 

@@ -9,8 +9,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from bayes_cliff import kl
-from bayes_cliff.cliffmap import CliffMap
+from bayes_cliff.maps import kl
+from bayes_cliff.maps.cliffmap import CliffMap
 
 
 def _single(centres, means, covs):

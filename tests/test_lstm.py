@@ -15,9 +15,10 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from bayes_cliff import config, lstm
+from bayes_cliff import config
+from bayes_cliff.data.trajectories import Trajectories
 from bayes_cliff.errors import InputError, SettingsError
-from bayes_cliff.trajectories import Trajectories
+from bayes_cliff.predict import lstm
 
 #: one set of settings for every test, so the jitted train step compiles once (hidden 16, 3 + 8 steps)
 SMALL = lstm.LSTMSettings(
@@ -200,7 +201,7 @@ def test_too_few_long_tracks_is_a_settings_error(tracks):
 def test_paper_model_toml_and_cli(tmp_path, tracks):
     from pathlib import Path
 
-    from bayes_cliff.commands import train_lstm
+    from bayes_cliff.cli import train_lstm
 
     paper = Path(__file__).resolve().parents[1] / "models" / "lstm-atc-paper.toml"
     s = config.section(config.load(paper), "lstm", lstm.LSTMSettings(), str(paper)).check()

@@ -8,9 +8,9 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from bayes_cliff.metrics import COLUMNS, default_horizons, evaluate, round_like_python
-from bayes_cliff.predictions import Predictions
-from bayes_cliff.trajectories import Trajectories
+from bayes_cliff.data.trajectories import Trajectories
+from bayes_cliff.evaluate.metrics import COLUMNS, default_horizons, evaluate, round_like_python
+from bayes_cliff.predict.predictions import Predictions
 
 
 def track(pid, t, x, y):

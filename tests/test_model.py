@@ -11,9 +11,9 @@ import pytest
 from numpyro.infer.util import log_density
 from scipy import stats
 
-from bayes_cliff.cliffmap import CliffMap
-from bayes_cliff.distributions import swgmm
-from bayes_cliff.model import (
+from bayes_cliff.maps.cliffmap import CliffMap
+from bayes_cliff.maps.distributions import swgmm
+from bayes_cliff.maps.model import (
     LATENT_SITES,
     bucket_model,
     cell_model,
@@ -23,8 +23,8 @@ from bayes_cliff.model import (
     site_values_to_params,
     swgmm_loglik,
 )
-from bayes_cliff.priors import Priors
-from bayes_cliff.svi import init_values, make_buckets
+from bayes_cliff.maps.priors import Priors
+from bayes_cliff.maps.svi import init_values, make_buckets
 
 TWO_PI = 2 * np.pi
 
@@ -153,7 +153,7 @@ def test_model_likelihood_paths_agree():
 
     ref = density(cell_model, (values, mask, pr), {"theta_ref": theta_ref})
     fast = density(cell_model, (values, mask, pr), {"theta_ref": theta_ref, "likelihood": "fast"})
-    from bayes_cliff.grid import CellObservations
+    from bayes_cliff.maps.cells import CellObservations
 
     cells = CellObservations(np.zeros((3, 2)), values, mask, mask.sum(1), np.ones(3), np.ones(3))
     buckets = make_buckets(cells, row_length=8)

@@ -7,9 +7,11 @@ from pathlib import Path
 
 import pytest
 
-from bayes_cliff import config, fitting, lstm
-from bayes_cliff.commands import predict as predict_command
+from bayes_cliff import config
+from bayes_cliff.cli import predict as predict_command
 from bayes_cliff.errors import InputError
+from bayes_cliff.maps import fit as fitting
+from bayes_cliff.predict import lstm
 
 MODELS = sorted((Path(__file__).resolve().parents[1] / "models").glob("*.toml"))
 

@@ -7,7 +7,7 @@ import math
 import jax.numpy as jnp
 import numpy as np
 
-from bayes_cliff.observed_velocity import circular_mean, gaussian_weights, observed_velocity
+from bayes_cliff.predict.observed_velocity import circular_mean, gaussian_weights, observed_velocity
 
 
 def test_weights_as_the_reference_computes_them():

@@ -10,8 +10,8 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from bayes_cliff import paper
-from bayes_cliff.paper import Cache, PaperSettings, StageRecord, StageResult, settings_hash
+from analysis import runner as paper
+from analysis.runner import Cache, PaperSettings, StageRecord, StageResult, settings_hash
 
 
 # ------------------------------------------------------------------------------------------------ cache
@@ -181,7 +181,7 @@ def test_settings_presets_and_cli_parser():
         PaperSettings.quick(kl_pairs=((100, 400),))
     import argparse
 
-    from bayes_cliff.commands import paper as command
+    from bayes_cliff.cli import paper as command
 
     parser = argparse.ArgumentParser()
     command.add_arguments(parser)

@@ -13,10 +13,10 @@ import pytest
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
-from bayes_cliff import plot  # noqa: E402
-from bayes_cliff.cliffmap import CliffMap  # noqa: E402
-from bayes_cliff.readers import Background  # noqa: E402
-from bayes_cliff.trajectories import Trajectories  # noqa: E402
+from bayes_cliff.data.readers import Background  # noqa: E402
+from bayes_cliff.data.trajectories import Trajectories  # noqa: E402
+from bayes_cliff.maps.cliffmap import CliffMap  # noqa: E402
+from bayes_cliff.plot import maps as plot
 
 from .conftest import need  # noqa: E402
 
@@ -123,8 +123,8 @@ def test_trajectories(background, tmp_path):
 
 @pytest.mark.realdata
 def test_published_atc_map_over_its_background(data_dir, tmp_path):
-    from bayes_cliff.cliffmap import read_csv
-    from bayes_cliff.readers import read_background
+    from bayes_cliff.data.readers import read_background
+    from bayes_cliff.maps.cliffmap import read_csv
 
     path = need(data_dir / "atc" / "atc-20121024-cliff.csv")
     with warnings.catch_warnings():

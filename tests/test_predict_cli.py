@@ -11,12 +11,12 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from bayes_cliff import cli
-from bayes_cliff.cliffmap import CliffMap, write_csv
+from bayes_cliff.cli import main as cli
+from bayes_cliff.data.trajectories import Trajectories
 from bayes_cliff.errors import DataWarning, SettingsError
-from bayes_cliff.lhmp import PRESETS, predict, resolve_settings
-from bayes_cliff.metrics import evaluate
-from bayes_cliff.trajectories import Trajectories
+from bayes_cliff.evaluate.metrics import evaluate
+from bayes_cliff.maps.cliffmap import CliffMap, write_csv
+from bayes_cliff.predict.methods import PRESETS, predict, resolve_settings
 
 from .conftest import need
 
@@ -97,7 +97,7 @@ def test_settings_and_bad_input(scene):
     assert resolve_settings("thor", dt=0.8).dt == 0.8
     a = PRESETS["atc-paper"]
     assert (a.observe_s, a.dt, a.radius, a.horizon, a.min_duration) == (3.2, 1.0, 1.0, 60.0, 60.0)
-    from bayes_cliff.commands import predict as command
+    from bayes_cliff.cli import predict as command
 
     assert set(command.PRESETS) == set(PRESETS) and set(command.MODES) == {"default", "reference"}
     bad = [dict(horizon=0.0), dict(horizon=-1.0), dict(dt=0.0), dict(dt=-0.4), dict(samples=0), dict(radius=0.0),
@@ -156,8 +156,8 @@ def test_cli_predict_evaluate(scene, tmp_path, capsys, only_our_commands):
 
 @pytest.mark.realdata
 def test_thor_reference_mode_matches_the_published_numbers(data_dir):
-    from bayes_cliff.cliffmap import read_csv
-    from bayes_cliff.readers import read
+    from bayes_cliff.data.readers import read
+    from bayes_cliff.maps.cliffmap import read_csv
 
     tr = read(str(need(data_dir / "thor1" / "exp-1-run-2.csv")), "thor")
     with warnings.catch_warnings():
@@ -178,9 +178,9 @@ def test_thor_reference_mode_matches_the_published_numbers(data_dir):
 
 
 def test_lstm_is_wired_through_predict(scene, monkeypatch):
-    """predict(method="lstm") selects the same people, then calls bayes_cliff.lstm.load and .predict."""
-    from bayes_cliff import lstm
-    from bayes_cliff.predictions import Predictions
+    """predict(method="lstm") selects the same people, then calls bayes_cliff.predict.lstm.load and .predict."""
+    from bayes_cliff.predict import lstm
+    from bayes_cliff.predict.predictions import Predictions
 
     calls = {}
 
@@ -202,7 +202,7 @@ def test_lstm_is_wired_through_predict(scene, monkeypatch):
         pred = predict("weights.lstm", tr, method="lstm", **{k: KW[k] for k in ("dt", "horizon", "observe")})
     assert calls == dict(model=("loaded", "weights.lstm"), ids=[1, 2], observe=3, horizon=7.0, dt=1.0)
     assert pred.method == "lstm" and pred.ds.attrs["n_standing"] == 1 and pred.ds.attrs["mode"] == "default"
-    from bayes_cliff.plot_predictions import COLOURS, plot_predictions
+    from bayes_cliff.plot.predictions import COLOURS, plot_predictions
 
     fig = plot_predictions(tr, lstm=pred, cvm=pred)
     colours = {line.get_color() for line in fig.axes[0].lines}

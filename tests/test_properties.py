@@ -18,15 +18,15 @@ from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 from scipy.stats import norm
 
-from bayes_cliff.cliffmap import TABLE_COLUMNS, CliffMap, read_csv, write_csv
-from bayes_cliff.distributions import SemiWrappedNormal
-from bayes_cliff.em import EMParams, PriorArrays, fit_em, log_prior, m_step, sufficient_stats
+from bayes_cliff.data.trajectories import Trajectories
 from bayes_cliff.errors import DataWarning
-from bayes_cliff.grid import gather_cells
-from bayes_cliff.kl import kl_divergence
-from bayes_cliff.priors import Priors
-from bayes_cliff.rollout import prepare_map, rollout
-from bayes_cliff.trajectories import Trajectories
+from bayes_cliff.maps.cells import gather_cells
+from bayes_cliff.maps.cliffmap import TABLE_COLUMNS, CliffMap, read_csv, write_csv
+from bayes_cliff.maps.distributions import SemiWrappedNormal
+from bayes_cliff.maps.em import EMParams, PriorArrays, fit_em, log_prior, m_step, sufficient_stats
+from bayes_cliff.maps.kl import kl_divergence
+from bayes_cliff.maps.priors import Priors
+from bayes_cliff.predict.rollout import prepare_map, rollout
 
 TWO_PI = 2.0 * np.pi
 #: derandomized: the suite draws the same examples on every run (CI stays reproducible); the bugs hypothesis found
@@ -419,10 +419,10 @@ def test_cvm_rollouts_are_finite_straight_lines(people):
 
 def test_headings_stay_below_two_pi_in_float32():
     """θ just below 2π, −2e-16 and a negative denormal: every place that wraps into [0, 2π) keeps float32 θ < 2π."""
-    from bayes_cliff.cliffmap import wrap_theta32
-    from bayes_cliff.distributions import wrap_positive
-    from bayes_cliff.em import to_cliffmap
-    from bayes_cliff.grid import empty_cells
+    from bayes_cliff.maps.cells import empty_cells
+    from bayes_cliff.maps.cliffmap import wrap_theta32
+    from bayes_cliff.maps.distributions import wrap_positive
+    from bayes_cliff.maps.em import to_cliffmap
 
     edge = np.array([TWO_PI - 1e-12, -2.220446049250313e-16, -1.401298464324817e-45, 0.0, 1.0])
     assert (wrap_theta32(edge).astype(np.float32) < TWO_PI).all() and (wrap_theta32(edge) >= 0).all()

@@ -11,9 +11,9 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from bayes_cliff import readers
+from bayes_cliff.data import readers
+from bayes_cliff.data.readers import read, read_background
 from bayes_cliff.errors import DataWarning, InputError, SettingsError
-from bayes_cliff.readers import read, read_background
 
 from .conftest import need
 

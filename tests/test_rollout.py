@@ -11,9 +11,9 @@ import pytest
 from numpyro import handlers
 from numpyro.infer import Predictive
 
-from bayes_cliff.cliffmap import CliffMap
-from bayes_cliff.grid_index import GridIndex, neighbours_dense
-from bayes_cliff.rollout import cliff_program, prepare_map, rollout, rollout_loop, select_location
+from bayes_cliff.maps.cliffmap import CliffMap
+from bayes_cliff.predict.neighbours import GridIndex, neighbours_dense
+from bayes_cliff.predict.rollout import cliff_program, prepare_map, rollout, rollout_loop, select_location
 
 TINY = 1e-14  # covariance so small that sampling is deterministic to float32
 #: every run below uses these shapes (people padded to P), so that tests share a few compilations

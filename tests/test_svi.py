@@ -13,10 +13,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from bayes_cliff.cliffmap import CliffMap
-from bayes_cliff.grid import RaggedCells
-from bayes_cliff.priors import Priors
-from bayes_cliff.svi import centre_angles, fit_nuts, fit_svi, posterior_datatree
+from bayes_cliff.maps.cells import RaggedCells
+from bayes_cliff.maps.cliffmap import CliffMap
+from bayes_cliff.maps.priors import Priors
+from bayes_cliff.maps.svi import centre_angles, fit_nuts, fit_svi, posterior_datatree
 
 TWO_PI = 2 * np.pi
 SIZES = np.array([40, 160, 640, 40, 160, 640])
@@ -218,8 +218,8 @@ def test_cell_lowrank_guide_groups_each_cells_latents():
     import numpyro
     from numpyro.infer import init_to_value
 
-    from bayes_cliff.model import sample_parameters
-    from bayes_cliff.svi import AutoCellLowRankNormal
+    from bayes_cliff.maps.model import sample_parameters
+    from bayes_cliff.maps.svi import AutoCellLowRankNormal
 
     n_cells, k = 5, PRIORS.n_components
 

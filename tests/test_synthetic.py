@@ -9,7 +9,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from bayes_cliff import synthetic as sy
+from bayes_cliff.data import synthetic as sy
 from bayes_cliff.errors import SettingsError
 
 N_PEOPLE = 400
@@ -155,7 +155,7 @@ def test_truth_table_is_a_valid_cliff_table(scene):
     np.testing.assert_array_equal(truth.c_tr, truth.c_rt)
     assert truth.observation_ratio.max() == pytest.approx(1.0) and (truth.observation_ratio > 0).all()
     assert (truth.motion_ratio == 1.0).all()
-    np.testing.assert_array_equal(truth[["x", "y"]] % 1.0, 0.0)  # grid points (i, j) * 1 m, as bayes_cliff.grid
+    np.testing.assert_array_equal(truth[["x", "y"]] % 1.0, 0.0)  # grid points (i, j) * 1 m, as bayes_cliff.maps.cells
     # heading noise: the narrowest components carry the model's 5 degrees
     assert np.rad2deg(np.sqrt(truth.c_tt.median())) == pytest.approx(5.0, abs=1.0)
     # derived from the route model only: the same table whatever the people drawn
@@ -227,7 +227,7 @@ def test_route_choice_matches_the_truths_traffic_model():
 
 
 def test_truth_builds_a_cliffmap(scene, frame):
-    cliffmap = pytest.importorskip("bayes_cliff.cliffmap")
+    cliffmap = pytest.importorskip("bayes_cliff.maps.cliffmap")
     import warnings
 
     with warnings.catch_warnings():

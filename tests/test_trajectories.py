@@ -7,8 +7,8 @@ import numpy as np
 import pandas as pd
 import pytest
 
+from bayes_cliff.data.trajectories import COLUMNS, Trajectories, finite_difference_velocity, wrap_angle
 from bayes_cliff.errors import InputError, SettingsError
-from bayes_cliff.trajectories import COLUMNS, Trajectories, finite_difference_velocity, wrap_angle
 
 
 def make(tracks: dict[int, tuple], name: str = "test") -> Trajectories:
@@ -258,7 +258,7 @@ def test_concat(three):
 # -- the reference filter on the real data (counts the published CLiFF-LHMP code reports) --------------------------
 @pytest.mark.realdata
 def test_moving_matches_the_reference_counts(data_dir):
-    from bayes_cliff.readers import read
+    from bayes_cliff.data.readers import read
 
     from .conftest import need
 

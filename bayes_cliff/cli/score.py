@@ -1,0 +1,46 @@
+"""``bayes-cliff score``: mean log-likelihood of held-out observations under a map, and its coverage."""
+
+from __future__ import annotations
+
+import json
+
+from bayes_cliff.data.readers import FORMATS
+from bayes_cliff.errors import SettingsError
+from bayes_cliff.maps.cells import MIN_SPEED
+
+HELP = "mean log-likelihood per held-out observation (nats) under a map, over the observations it covers"
+
+
+def add_arguments(parser) -> None:
+    parser.add_argument("--map", required=True, metavar="MAP", help="MAP.csv (reference 11 columns) or MAP.nc")
+    parser.add_argument("--data", required=True, metavar="PATH", help="a file or a quoted glob of files")
+    parser.add_argument("--format", required=True, metavar="FMT", help=f"one of: {', '.join(FORMATS)}")
+    parser.add_argument("--radius", type=float, metavar="M",
+                        help="an observation is covered by the nearest map location within this [m] (default: the "
+                             "map's radius; for a CSV map, its grid spacing)")
+    parser.add_argument("--min-speed", type=float, default=MIN_SPEED, metavar="V",
+                        help=f"only moving samples (speed >= V m/s) are scored (default {MIN_SPEED:g})")
+    parser.add_argument("--json", action="store_true", help="print one line of JSON: loglik_mean, n_obs, covered_share")
+
+
+def run(args) -> int:
+    from bayes_cliff.data.readers import read
+    from bayes_cliff.maps.cliffmap import read as read_map
+    from bayes_cliff.maps.fit import score
+
+    if args.radius is not None and not args.radius > 0:
+        raise SettingsError(f"--radius must be > 0 m (got {args.radius})")
+    cmap = read_map(args.map)
+    tr = read(args.data, args.format)
+    res = score(cmap, tr, radius=args.radius, min_speed=args.min_speed)
+    if args.json:
+        out = {k: res[k] for k in ("loglik_mean", "n_obs", "covered_share")}
+        out["loglik_mean"] = None if out["loglik_mean"] != out["loglik_mean"] else round(out["loglik_mean"], 6)
+        out["covered_share"] = round(out["covered_share"], 6)
+        print(json.dumps(out, separators=(",", ":")))
+        return 0
+    ll = "n/a (no covered observation)" if res["n_obs"] == 0 else f"{res['loglik_mean']:.4f} nats per observation"
+    print(f"map       {args.map} ({cmap.n_locations} locations, {cmap.n_active_components()} components)")
+    print(f"loglik    {ll}")
+    print(f"covered   {res['n_obs']:,} of {res['n_total']:,} moving observations ({100 * res['covered_share']:.1f}%)")
+    return 0

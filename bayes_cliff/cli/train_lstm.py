@@ -1,0 +1,65 @@
+"""``bayes-cliff train-lstm``: train the vanilla LSTM baseline and save it to one weights file."""
+
+from __future__ import annotations
+
+import dataclasses
+import sys
+
+HELP = "Train the vanilla LSTM baseline; save weights, normalisation and settings to one file."
+
+#: command-line flag (argparse dest) -> LSTMSettings field; unset flags keep the model TOML's value
+_OVERRIDES = {
+    "observe": "observe",
+    "horizon": "horizon",
+    "dt": "dt",
+    "min_duration": "min_duration",
+    "max_steps": "max_steps",
+    "hidden_size": "hidden_size",
+}
+
+
+def add_arguments(parser) -> None:
+    parser.add_argument("--data", required=True, help="track file or a quoted glob of files of one format")
+    parser.add_argument("--format", required=True, help="atc, atc-1hz, thor, thor-magni, eth-ucy or csv")
+    parser.add_argument("--out", required=True, help="weights file to write (npz: weights + normalisation + settings)")
+    parser.add_argument(
+        "--tracks",
+        type=int,
+        default=None,
+        help="train on N tracks drawn at random (with --seed) from those long enough",
+    )
+    parser.add_argument("--seed", type=int, default=0, help="random seed: track draw, initialisation, batches")
+    parser.add_argument(
+        "--model", default=None, help="model TOML with an [lstm] table (e.g. models/lstm-atc-paper.toml)"
+    )
+    parser.add_argument("--observe", type=int, default=None, help="observed points at the prediction rate (default 3)")
+    parser.add_argument("--horizon", type=float, default=None, help="trained horizon [s] (default 60)")
+    parser.add_argument("--dt", type=float, default=None, help="prediction step [s] (default 1)")
+    parser.add_argument("--min-duration", type=float, default=None, help="only tracks at least this long [s]")
+    parser.add_argument("--max-steps", type=int, default=None, help="training step budget (default from [lstm])")
+    parser.add_argument("--hidden-size", type=int, default=None, help="LSTM hidden size (default 128)")
+
+
+def run(args) -> int:
+    import jax
+
+    from bayes_cliff import config
+    from bayes_cliff.data.readers import read
+    from bayes_cliff.predict import lstm
+
+    model_path = str(args.model) if args.model else "<defaults>"
+    settings = config.section(config.load(args.model), "lstm", lstm.LSTMSettings(), model_path)
+    overrides = {field: getattr(args, dest) for dest, field in _OVERRIDES.items() if getattr(args, dest) is not None}
+    settings = dataclasses.replace(settings, **overrides).check()
+    trajectories = read(args.data, args.format)
+    trained = lstm.train(trajectories, settings, key=jax.random.key(args.seed), tracks=args.tracks)
+    trained.info.update(seed=args.seed, model=model_path)
+    lstm.save(trained, args.out)
+    info = trained.info
+    print(
+        f"trained LSTM on {info['tracks']} tracks ({info['train_windows']} training / {info['val_windows']} validation"
+        f" windows): {info['steps']} steps, best validation loss {info['best_val_loss']:.4g} at step"
+        f" {info['best_step']}; wrote {args.out}",
+        file=sys.stdout,
+    )
+    return 0

@@ -1,0 +1,220 @@
+"""Fitting a CLiFF map to trajectories: gridding + per-cell SWGMM fits (EM = MAP, SVI = posterior).
+
+The ``[grid]``, ``[priors]`` and ``[fit]`` tables of a ``models/*.toml`` configure it (defaults below and in
+``models/default.toml``); explicit keyword arguments override the configuration.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import warnings
+from dataclasses import dataclass
+from typing import Any
+
+import jax
+import numpy as np
+
+from bayes_cliff import config as config_mod
+from bayes_cliff.errors import DataWarning, SettingsError
+from bayes_cliff.maps.cells import MIN_COUNT, MIN_SPEED, RaggedCells, gather_cells
+from bayes_cliff.maps.cliffmap import CliffMap
+from bayes_cliff.maps.priors import Priors
+
+ENGINES = ("em", "svi")
+
+
+@dataclass(frozen=True)
+class GridSettings:
+    """``[grid]``: how observations are gathered into cells."""
+
+    resolution: float = 1.0  #: grid spacing [m]
+    radius: float | None = None  #: gathering radius [m]; None: = resolution
+    min_count: int = MIN_COUNT  #: fewest moving samples for a cell to be fitted
+    min_speed: float = MIN_SPEED  #: samples slower than this [m/s] are "not moving" (motion ratio only)
+    origin_x: float = 0.0  #: a grid point [m] (centres at origin + (i, j)·resolution)
+    origin_y: float = 0.0
+
+
+@dataclass(frozen=True)
+class FitSettings:
+    """``[fit]``: the per-cell fit."""
+
+    engine: str = "em"  #: "em" (MAP point map) or "svi" (posterior map, initialised from EM)
+    max_iter: int = 200  #: most EM iterations per cell
+    tol: float = 1e-5  #: EM stops when the log posterior changes by less than tol·max(|lp|, n_obs)
+    windings: int = 1  #: W, 2π shifts summed on each side in the semi-wrapped normal
+    init_size: int = 256  #: per-cell subsample for the k-means++ initialisation
+    lloyd_iters: int = 10  #: Lloyd steps after k-means++
+    row_length: int = 64  #: observations per row of the EM layout
+    bucket_slots: int = 32768  #: observations per EM bucket (bounds peak memory)
+    round_steps: int = 20  #: EM steps per round (unfinished cells are repacked between rounds)
+    svi_steps: int = 1000  #: SVI optimisation steps
+    svi_draws: int = 100  #: posterior draws kept in an SVI map
+    svi_guide: str = "normal"  #: "normal" (mean field) or "lowrank"
+
+
+@dataclass(frozen=True)
+class Settings:
+    grid: GridSettings
+    priors: Priors
+    fit: FitSettings
+
+
+def settings(config: dict[str, Any] | str | None = None, source: str = "<model>") -> Settings:
+    """The ``[grid]``, ``[priors]``, ``[fit]`` settings of a model configuration (dict or TOML path) over the
+    defaults."""
+    if config is None or isinstance(config, dict):
+        cfg = config or {}
+    else:
+        source = str(config)
+        cfg = config_mod.load(config)
+    try:
+        out = Settings(
+            grid=config_mod.section(cfg, "grid", GridSettings(), source),
+            priors=config_mod.section(cfg, "priors", Priors(), source),
+            fit=config_mod.section(cfg, "fit", FitSettings(), source),
+        )
+    except TypeError as err:  # pragma: no cover - dataclasses.replace with bad types
+        raise SettingsError(f"{source}: {err}") from None
+    if out.fit.engine not in ENGINES:
+        raise SettingsError(f"{source}: [fit] engine must be one of {', '.join(ENGINES)} (got {out.fit.engine!r})")
+    _check_values(out, source)
+    return out
+
+
+def _check_values(s: Settings, source: str) -> None:
+    """SettingsError naming the configuration for a value out of range (before any data are read)."""
+    from bayes_cliff.maps.em import _check_priors
+
+    g, f = s.grid, s.fit
+    problems = []
+    if not (g.resolution > 0 and (g.radius is None or g.radius > 0)):
+        problems.append(f"[grid] resolution and radius must be > 0 m (got {g.resolution}, {g.radius})")
+    if g.min_count < 1:
+        problems.append(f"[grid] min_count must be >= 1 (got {g.min_count})")
+    if f.windings < 0 or f.max_iter < 0 or f.round_steps < 1 or f.row_length < 1 or f.init_size < 1:
+        problems.append("[fit] windings and max_iter must be >= 0; round_steps, row_length and init_size >= 1")
+    try:
+        _check_priors(s.priors)
+    except SettingsError as err:
+        problems.append(str(err))
+    if problems:
+        raise SettingsError(f"{source}: {problems[0]}")
+
+
+def cells_of(trajectories, grid: GridSettings) -> RaggedCells:
+    """Gather a :class:`~bayes_cliff.data.trajectories.Trajectories`' observations into cells."""
+    obs = trajectories.observations() if hasattr(trajectories, "observations") else trajectories
+    return gather_cells(
+        obs["x"], obs["y"], obs["heading"], obs["speed"], resolution=grid.resolution, radius=grid.radius,
+        min_count=grid.min_count, min_speed=grid.min_speed, origin=(grid.origin_x, grid.origin_y),
+    )
+
+
+def fit(
+    trajectories,
+    *,
+    resolution: float | None = None,
+    radius: float | None = None,
+    engine: str | None = None,
+    key: jax.Array | None = None,
+    priors: Priors | None = None,
+    config: dict[str, Any] | str | None = None,
+    progress: bool = True,
+) -> CliffMap:
+    """Fit a CLiFF map to trajectories.
+
+    :param trajectories: a :class:`~bayes_cliff.data.trajectories.Trajectories` (or a dict of flat ``x``, ``y`` [m],
+        ``speed`` [m/s], ``heading`` [rad] arrays, as ``Trajectories.observations()`` gives).
+    :param resolution: grid spacing [m] (default 1.0 or the configuration's ``[grid] resolution``).
+    :param radius: gathering radius [m] (default: the resolution).
+    :param engine: ``"em"`` (MAP point map) or ``"svi"`` (posterior map with a leading draw axis, from EM).
+    :param key: ``jax.random`` key (required): same key, same map.
+    :param priors: :class:`~bayes_cliff.maps.priors.Priors` (default: the configuration's ``[priors]``).
+    :param config: a model configuration (dict from :func:`bayes_cliff.config.load` or a TOML path).
+    """
+    if key is None:
+        raise SettingsError("fit needs a jax.random key (key=jax.random.key(seed))")
+    s = settings(config)
+    grid = s.grid
+    if resolution is not None:
+        grid = dataclasses.replace(grid, resolution=float(resolution), radius=grid.radius)
+    if radius is not None:
+        grid = dataclasses.replace(grid, radius=float(radius))
+    priors = s.priors if priors is None else priors
+    engine = s.fit.engine if engine is None else engine
+    if engine not in ENGINES:
+        raise SettingsError(f"engine must be one of {', '.join(ENGINES)} (got {engine!r})")
+    f = s.fit
+    cells = cells_of(trajectories, grid)
+    em_key, svi_key = jax.random.split(key)
+    from bayes_cliff.maps.em import fit_em
+
+    cmap = fit_em(
+        cells, priors, em_key, max_iter=f.max_iter, tol=f.tol, windings=f.windings, row_length=f.row_length,
+        bucket_slots=f.bucket_slots, init_size=f.init_size, lloyd_iters=f.lloyd_iters, round_steps=f.round_steps,
+        progress=progress,
+    )
+    if engine == "em":
+        return cmap
+    try:
+        from bayes_cliff.maps.svi import fit_svi
+    except ImportError as err:
+        raise SettingsError(f"the SVI engine is not installed (bayes_cliff.maps.svi: {err}); use engine='em'") from None
+    if cmap.n_locations == 0:
+        warnings.warn("SVI: the map is empty; nothing to sample", DataWarning, stacklevel=2)
+        return cmap
+    if cmap.n_locations != cells.n_cells:  # EM dropped a cell: keep the cells that have a location
+        have = {tuple(c) for c in np.asarray(cmap.centres, np.float64).round(6).tolist()}
+        keep = [i for i, c in enumerate(np.asarray(cells.centres, np.float32).astype(np.float64).round(6).tolist())
+                if tuple(c) in have]
+        cells = cells.take(np.asarray(keep))
+    return fit_svi(cells, init=cmap, priors=priors, key=svi_key, steps=f.svi_steps, num_draws=f.svi_draws,
+                   guide=f.svi_guide, progress=progress)
+
+
+def score(cmap: CliffMap, trajectories, *, radius: float | None = None, min_speed: float = MIN_SPEED,
+          chunk: int = 65536) -> dict[str, float]:
+    """Mean log-likelihood of held-out observations under a map.
+
+    Held-out observations are the moving samples (speed >= ``min_speed`` [m/s]; the map models only those).
+    An observation is *covered* when a map location lies within ``radius`` [m] (default: the map's radius);
+    it is scored under the nearest such location's mixture. A posterior map scores the posterior predictive
+    (log of the density averaged over draws).
+
+    :returns: ``loglik_mean`` [nats per covered observation, density per (rad · m/s)], ``n_obs`` (covered
+        observations), ``covered_share`` (n_obs / moving observations), ``n_total`` (moving observations).
+    """
+    import jax.numpy as jnp
+    from jax.scipy.special import logsumexp
+    from scipy.spatial import cKDTree
+
+    from bayes_cliff.maps.cells import clean_observations
+
+    obs = trajectories.observations() if hasattr(trajectories, "observations") else trajectories
+    x, y, theta, rho = clean_observations(obs["x"], obs["y"], obs["heading"], obs["speed"], source="score")
+    moving = rho >= min_speed
+    x, y, theta, rho = x[moving], y[moving], theta[moving], rho[moving]
+    n_total = len(x)
+    radius = float(cmap.radius if radius is None else radius)
+    if n_total == 0 or cmap.n_locations == 0:
+        return {"loglik_mean": float("nan"), "n_obs": 0, "covered_share": 0.0, "n_total": n_total}
+    tree = cKDTree(np.asarray(cmap.centres, np.float64))
+    dist, idx = tree.query(np.stack([x, y], -1), k=1, distance_upper_bound=radius * (1 + 1e-9))
+    covered = np.isfinite(dist)
+    idx = idx[covered]
+    theta, rho = theta[covered], rho[covered]
+    draws = [cmap] if cmap.n_draws is None else [cmap.draw(i) for i in range(cmap.n_draws)]
+    total = 0.0
+    for lo in range(0, len(idx), chunk):
+        sl = slice(lo, lo + chunk)
+        lps = jnp.stack([d.log_prob(theta[sl], rho[sl], idx[sl]) for d in draws])
+        lp = logsumexp(lps, axis=0) - np.log(len(draws))
+        total += float(np.asarray(lp, np.float64).sum())
+    n_obs = int(covered.sum())
+    return {
+        "loglik_mean": total / n_obs if n_obs else float("nan"),
+        "n_obs": n_obs,
+        "covered_share": n_obs / n_total,
+        "n_total": n_total,
+    }

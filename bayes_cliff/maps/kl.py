@@ -1,0 +1,170 @@
+"""KL divergence between two CLiFF maps, per cell, by Monte Carlo with exact log-densities.
+
+There is no closed form for mixtures, so for every cell both maps cover
+
+    KL(p‖q) ≈ (1/n) Σ_i [log p(x_i) − log q(x_i)],   x_i ~ p,
+
+with standard error sd/√n. The semi-wrapped densities are evaluated exactly (three windings), so the
+θ = 0/2π seam costs nothing. (``arviz.kl_divergence`` is a nearest-neighbour estimate in Euclidean
+space, blind to the seam, and is not used.) Cells are matched by their centre (within half a grid
+step); cells that only one map covers are kept and marked in ``coverage`` with KL left missing.
+
+Numerics: float32 log-densities are accurate to ~1e-6 relative, far below the Monte Carlo error of
+a few thousand draws; KL(p‖p) is exactly 0 because both terms are the same computation.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pandas as pd
+
+from bayes_cliff.maps.cliffmap import CliffMap
+from bayes_cliff.maps.distributions import swgmm
+
+COVERAGE = ("both", "p_only", "q_only")
+
+
+def match_cells(p: CliffMap, q: CliffMap, tol: float | None = None):
+    """Pair cells of ``p`` and ``q`` by centre: returns (both_p, both_q, only_p, only_q) index arrays."""
+    cp, cq = np.asarray(p.centres, np.float64), np.asarray(q.centres, np.float64)
+    tol = 0.5 * min(p.resolution, q.resolution) if tol is None else tol
+    if len(cp) == 0 or len(cq) == 0:
+        return (np.zeros(0, int), np.zeros(0, int), np.arange(len(cp)), np.arange(len(cq)))
+    step = max(tol * 2, 1e-9)
+    kp, kq = (pd.DataFrame(np.round(c / step).astype(np.int64), columns=["kx", "ky"]) for c in (cp, cq))
+    pairs = kp.reset_index(names="ip").merge(kq.reset_index(names="iq"), on=["kx", "ky"]).sort_values("ip")
+    both_p, both_q = pairs["ip"].to_numpy(int), pairs["iq"].to_numpy(int)
+    close = np.abs(cp[both_p] - cq[both_q]).max(1) <= tol
+    both_p, both_q = both_p[close], both_q[close]
+    only_p = np.setdiff1d(np.arange(len(cp)), both_p)
+    only_q = np.setdiff1d(np.arange(len(cq)), both_q)
+    return both_p, both_q, only_p, only_q
+
+
+def _sub(m: CliffMap, idx):
+    return m.weights[idx], m.means[idx], m.covs[idx], m.mask[idx]
+
+
+@jax.jit
+def _mc_terms(key, wp, mp, cp, kp, wq, mq, cq, kq, n_samples_template):
+    """log p(x) − log q(x) for x ~ p, shape (n, cells)."""
+    p = swgmm(wp, mp, cp, kp)
+    q = swgmm(wq, mq, cq, kq)
+    x = p.sample(key, n_samples_template.shape)
+    return p.log_prob(x) - q.log_prob(x)
+
+
+def _kl_cells(p, q, ip, iq, key, n_samples: int, chunk: int = 256):
+    """Monte Carlo KL over matched cells, in fixed-size chunks (one compilation, padded last chunk)."""
+    n = len(ip)
+    mean = np.zeros(n)
+    se = np.zeros(n)
+    if n == 0:
+        return mean, se
+    chunk = min(chunk, 1 << int(np.ceil(np.log2(n))))
+    template = jnp.zeros((n_samples,))
+    for start in range(0, n, chunk):
+        stop = min(start + chunk, n)
+        take = np.r_[np.arange(start, stop), np.full(chunk - (stop - start), start)]  # pad with a real cell
+        key, sub = jax.random.split(key)
+        d = np.asarray(_mc_terms(sub, *_sub(p, ip[take]), *_sub(q, iq[take]), template), np.float64)
+        d = d[:, : stop - start]
+        mean[start:stop] = d.mean(0)
+        se[start:stop] = d.std(0, ddof=1) / np.sqrt(n_samples)
+    return mean, se
+
+
+def kl_divergence(p: CliffMap, q: CliffMap, key: jax.Array, *, n_samples: int = 4000):
+    """Per-cell KL(p‖q), KL(q‖p) and their sum (symmetric, Jeffreys), with Monte Carlo standard errors.
+
+    Posterior maps are reduced to their posterior mean first. Returns an ``xarray.Dataset`` over dim
+    ``cell`` (the union of both maps' cells) with coordinates ``x``, ``y`` [m] and ``coverage`` ("both",
+    "p_only", "q_only"), and variables ``kl_pq``, ``kl_pq_se``, ``kl_qp``, ``kl_qp_se``, ``kl_sym``,
+    ``kl_sym_se`` [nats]; KL values are NaN exactly where ``coverage != "both"`` (undefined there), so
+    ``ds.kl_pq.mean()`` averages the cells both maps cover.
+    """
+    import xarray as xr
+
+    if n_samples < 2:
+        raise ValueError("n_samples must be at least 2 (for a standard error)")
+    p, q = p.posterior_mean(), q.posterior_mean()
+    bp, bq, op, oq = match_cells(p, q)
+    k1, k2 = jax.random.split(key)
+    kl_pq, se_pq = _kl_cells(p, q, bp, bq, k1, n_samples)
+    kl_qp, se_qp = _kl_cells(q, p, bq, bp, k2, n_samples)
+
+    cp, cq = np.asarray(p.centres, np.float64), np.asarray(q.centres, np.float64)
+    xy = np.concatenate([cp[bp], cp[op], cq[oq]]).reshape(-1, 2)
+    coverage = np.array(["both"] * len(bp) + ["p_only"] * len(op) + ["q_only"] * len(oq), dtype=object)
+    pad = np.full(len(op) + len(oq), np.nan)
+
+    def col(v):
+        return ("cell", np.concatenate([v, pad]))
+
+    ds = xr.Dataset(
+        {
+            "kl_pq": col(kl_pq),
+            "kl_pq_se": col(se_pq),
+            "kl_qp": col(kl_qp),
+            "kl_qp_se": col(se_qp),
+            "kl_sym": col(kl_pq + kl_qp),
+            "kl_sym_se": col(np.sqrt(se_pq**2 + se_qp**2)),
+        },
+        coords={"x": ("cell", xy[:, 0]), "y": ("cell", xy[:, 1]), "coverage": ("cell", coverage.astype(str))},
+        attrs={
+            "n_samples": int(n_samples),
+            "estimator": "Monte Carlo, exact semi-wrapped log-densities, x ~ p (resp. q)",
+            "units": "nats",
+            "cells_both": int(len(bp)),
+            "cells_p_only": int(len(op)),
+            "cells_q_only": int(len(oq)),
+        },
+    )
+    for v in ds.data_vars:
+        ds[v].attrs["units"] = "nats"
+    return ds
+
+
+def heatmap(ds, variable: str = "kl_pq", background=None, ax=None, resolution: float | None = None,
+            vmax: float | None = None, title: str | None = None):
+    """KL per cell as coloured squares over the background; cells covered by one map only are hatched grey."""
+    import matplotlib.pyplot as plt
+    from matplotlib.collections import PatchCollection
+    from matplotlib.patches import Rectangle
+
+    if ax is None:
+        _, ax = plt.subplots(figsize=(10, 5))
+    if background is not None:
+        ax.imshow(background.image, extent=background.extent, origin="upper", cmap="gray", alpha=0.6,
+                  zorder=0)
+    x, y = ds["x"].values, ds["y"].values
+    if resolution is None:
+        ux = np.unique(np.round(x, 6))
+        resolution = float(np.diff(ux).min()) if len(ux) > 1 else 1.0
+    h = resolution / 2
+    both = ds["coverage"].values == "both"
+    vals = ds[variable].values[both]
+    vmax = vmax if vmax is not None else (float(np.nanpercentile(vals, 98)) if vals.size else 1.0)
+    rects = [Rectangle((xi - h, yi - h), resolution, resolution) for xi, yi in zip(x[both], y[both], strict=True)]
+    pc = PatchCollection(rects, cmap="YlOrRd", edgecolor="none", zorder=2)  # warmer = larger divergence
+    pc.set_array(vals)
+    pc.set_clim(0, max(vmax, 1e-9))
+    ax.add_collection(pc)
+    other = [Rectangle((xi - h, yi - h), resolution, resolution) for xi, yi in zip(x[~both], y[~both], strict=True)]
+    if other:
+        ax.add_collection(PatchCollection(other, facecolor="none", edgecolor="0.5", hatch="///", lw=0.3, zorder=2))
+    plt.colorbar(pc, ax=ax, label=f"{variable} [nats]", shrink=0.8)
+    if background is not None:
+        ax.set_xlim(background.extent[0], background.extent[1])
+        ax.set_ylim(background.extent[2], background.extent[3])
+    elif len(x):
+        ax.set_xlim(x.min() - 1, x.max() + 1)
+        ax.set_ylim(y.min() - 1, y.max() + 1)
+    ax.set_aspect("equal")
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+    mean = np.nanmean(vals) if vals.size else float("nan")
+    ax.set_title(title or f"{variable}: mean {mean:.3f} nats over {both.sum()} shared cells")
+    return ax
