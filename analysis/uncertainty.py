@@ -32,6 +32,7 @@ import pandas as pd
 
 from analysis import common
 from analysis.runner import Context, StageResult
+from bayes_cliff.angles import wrap_positive
 
 TITLE = "Uncertainty: the Bayesian map, its diagnostics, and calibrated predictions"
 LEVELS = np.round(np.arange(0.1, 0.91, 0.1), 2)
@@ -96,7 +97,7 @@ def circular_summary(post) -> pd.DataFrame:
         "cell": cell, "component": comp, "x": centres[cell, 0], "y": centres[cell, 1],
         "count": np.asarray(post.counts)[cell],
         "weight_mean": w.mean(0)[cell, comp], "weight_sd": w.std(0, ddof=1)[cell, comp],
-        "theta_circ_mean": np.mod(np.arctan2(s_, c), 2 * np.pi)[cell, comp],
+        "theta_circ_mean": wrap_positive(np.arctan2(s_, c))[cell, comp],
         "theta_circ_sd": np.sqrt(-2 * np.log(r))[cell, comp],
         "rho_mean": rho.mean(0)[cell, comp], "rho_sd": rho.std(0, ddof=1)[cell, comp],
     })
@@ -259,7 +260,7 @@ def velocity_ppc(ctx: Context, cmap, label: str, key, n_ref: int = 256) -> tuple
     o = ctx.data.test.observations()
     moving = o["speed"] >= 0.05
     x, y = o["x"][moving], o["y"][moving]
-    values = np.c_[np.mod(o["heading"][moving], 2 * np.pi), o["speed"][moving]]
+    values = np.c_[wrap_positive(o["heading"][moving]), o["speed"][moving]]
     cell = _assign(cmap, x, y, s.radius)
     inside = cell >= 0
     cell, values = cell[inside], values[inside]

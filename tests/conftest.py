@@ -18,6 +18,9 @@ from bayes_cliff.data.paths import shared_data_dir  # noqa: E402
 
 DATA = shared_data_dir()
 
+#: the project's own small test files (bad inputs, one file per format, maps)
+FIXTURES = Path(__file__).parent / "fixtures"
+
 
 @pytest.fixture(scope="session")
 def data_dir() -> Path:

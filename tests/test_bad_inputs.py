@@ -1,4 +1,4 @@
-"""The bad-input corpus (tests/data/bad/) through the command line, in-process.
+"""The bad-input corpus (tests/fixtures/bad/) through the command line, in-process.
 
 Every fatal case: exit status 2, exactly one error line that names the file (and the row and column where the
 problem has one), no traceback, and nothing written (neither the --out file nor a ``.part`` temporary).
@@ -26,10 +26,11 @@ from bayes_cliff.cli import main as cli
 from bayes_cliff.errors import DataWarning
 from bayes_cliff.maps.cliffmap import read as read_map
 from bayes_cliff.predict.predictions import Predictions
+from tests.conftest import FIXTURES
 
 HERE = Path(__file__).parent
-BAD = HERE / "data" / "bad"
-MAPS = HERE / "data" / "maps"
+BAD = FIXTURES / "bad"
+MAPS = FIXTURES / "maps"
 GOOD_MAP = MAPS / "two_locations.csv"
 
 #: predict flags small enough to share one compiled rollout between the cases (3 people, 4 samples, 6 steps)

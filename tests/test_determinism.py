@@ -27,8 +27,7 @@ import pytest
 from bayes_cliff.cli import main as cli
 from bayes_cliff.predict import lstm
 from bayes_cliff.predict.predictions import Predictions
-
-from .conftest import need
+from tests.conftest import need
 
 REPO = Path(__file__).resolve().parents[1]
 

@@ -419,9 +419,10 @@ def test_cvm_rollouts_are_finite_straight_lines(people):
 
 def test_headings_stay_below_two_pi_in_float32():
     """θ just below 2π, −2e-16 and a negative denormal: every place that wraps into [0, 2π) keeps float32 θ < 2π."""
+    from bayes_cliff.angles import wrap_positive
     from bayes_cliff.maps.cells import empty_cells
-    from bayes_cliff.maps.cliffmap import wrap_theta32
-    from bayes_cliff.maps.distributions import wrap_positive
+
+    wrap_theta32 = wrap_positive  # the NumPy path
     from bayes_cliff.maps.em import to_cliffmap
 
     edge = np.array([TWO_PI - 1e-12, -2.220446049250313e-16, -1.401298464324817e-45, 0.0, 1.0])

@@ -36,7 +36,8 @@ from typing import NamedTuple
 import numpy as np
 import pandas as pd
 
-from bayes_cliff.data.trajectories import COLUMNS, Trajectories, finite_difference_velocity, wrap_angle
+from bayes_cliff.angles import TWO_PI, wrap_pi
+from bayes_cliff.data.trajectories import COLUMNS, Trajectories, finite_difference_velocity
 from bayes_cliff.errors import DataWarning, InputError, SettingsError
 
 #: format name -> what the file holds
@@ -64,7 +65,7 @@ _MAX_POSITION = 5000.0
 #: a speed the file gives above this [m/s] is not a person walking (a corrupt cell, or another unit)
 MAX_SPEED = 50.0
 #: a heading the file gives outside [-this, this] [rad] is not radians (degrees?)
-_MAX_ABS_HEADING = 2.0 * np.pi + 1e-6
+_MAX_ABS_HEADING = TWO_PI + 1e-6
 
 
 @dataclass(frozen=True)
@@ -413,7 +414,7 @@ def read(path_or_glob: str | os.PathLike, format: str) -> Trajectories:
     if "speed" not in cols:
         cols = _drop_one_point_tracks(cols, where)
         cols["speed"], cols["heading"] = finite_difference_velocity(cols["id"], cols["t"], cols["x"], cols["y"])
-    cols["heading"] = wrap_angle(cols["heading"])
+    cols["heading"] = wrap_pi(cols["heading"])
     frame = pd.DataFrame({"person_id": cols["id"], **{c: cols[c] for c in COLUMNS[1:]}})
     name = files[0].stem if len(files) == 1 else Path(where).name
     return Trajectories(frame, name)

@@ -41,6 +41,7 @@ import pandas as pd
 from scipy.sparse.csgraph import shortest_path
 from scipy.special import ndtri
 
+from bayes_cliff.angles import TWO_PI, wrap_pi, wrap_positive
 from bayes_cliff.errors import SettingsError
 
 if TYPE_CHECKING:
@@ -57,7 +58,6 @@ __all__ = [
     "TRUTH_COLUMNS",
 ]
 
-TWO_PI = 2.0 * np.pi
 TRUTH_COLUMNS = ["x", "y", "theta", "rho", "c_tt", "c_tr", "c_rt", "c_rr", "weight", "motion_ratio",
                  "observation_ratio"]
 _N_SWAY = 4  # sinusoids in the lateral sway
@@ -225,12 +225,6 @@ def _segments_hit(a: np.ndarray, b: np.ndarray, poly: np.ndarray, tol: float = 1
     return ~sep
 
 
-def _wrap(a: np.ndarray) -> np.ndarray:
-    """Angles wrapped into [-pi, pi)."""
-    w = np.mod(a + np.pi, TWO_PI) - np.pi
-    return np.where(w >= np.pi, w - TWO_PI, w)
-
-
 # ----------------------------------------------------------------------------------------------------------------
 # Route network
 
@@ -288,7 +282,7 @@ def _pieces(v: np.ndarray, caps: np.ndarray, r_max: float, r_safe: float,
     seg = np.diff(v, axis=0)
     ell = np.hypot(seg[:, 0], seg[:, 1])
     h = np.arctan2(seg[:, 1], seg[:, 0])
-    turn = _wrap(h[1:] - h[:-1])
+    turn = wrap_pi(h[1:] - h[:-1])
     a = np.abs(turn)
     tan_half = np.tan(np.minimum(a, np.pi - 1e-6) / 2.0)
     t = np.minimum(r_max * tan_half, caps)
@@ -441,7 +435,7 @@ def _network(layout: FloorPlan, s: Settings) -> _Network:
             h_first[i, j], h_last[i, j] = np.arctan2(d0[1], d0[0]), np.arctan2(d1[1], d1[0])
             trim0[i, j] = min(_TRIM, 0.45 * np.hypot(*d0)) if is_goal[i] else 0.0
             trim1[i, j] = min(_TRIM, 0.45 * np.hypot(*d1)) if is_goal[j] else 0.0
-    turn = np.abs(_wrap(h_first[None, :, :] - h_last[:, :, None]))  # [i, g, j]
+    turn = np.abs(wrap_pi(h_first[None, :, :] - h_last[:, :, None]))  # [i, g, j]
     turn = np.where(np.isnan(turn) | ~is_goal[None, :, None], np.inf, turn)
 
     n_parts = n_s * n_s + n_s**3
@@ -720,7 +714,7 @@ def _simulate_frame(n_people: int, key: jax.Array, hz: float, layout: FloorPlan,
         "x": x - d * np.sin(h),
         "y": y + d * np.cos(h),
         "speed": ds_dt * np.hypot(along, dd),
-        "heading": _wrap(h + np.arctan2(dd, along)),
+        "heading": wrap_pi(h + np.arctan2(dd, along)),
     })
     return frame[np.repeat(counts >= 2, counts)].reset_index(drop=True)
 
@@ -866,7 +860,7 @@ def ground_truth(layout: FloorPlan | None = None, settings: Settings | None = No
     near = (np.maximum(np.abs(di) - 0.5, 0) ** 2 + np.maximum(np.abs(dj) - 0.5, 0) ** 2) * res**2 <= radius**2
     n_bins = 72
     width = TWO_PI / n_bins
-    hb = np.mod(h, TWO_PI)
+    hb = wrap_positive(h)
     b = np.minimum((hb // width).astype(np.int64), n_bins - 1)
     delta = hb - (b + 0.5) * width
     cells, masses, which = [], [], []
@@ -936,7 +930,7 @@ def _cell_components(acc: np.ndarray, width: float, obs_ratio: float) -> list[di
         dev = centre - mean
         var = (np.sum(m * dev**2) + 2 * np.sum(dev * acc[1, ch]) + np.sum(acc[2, ch])) / wm
         noise = np.sum(acc[3, ch]) / wm
-        theta = np.mod(ch[0] * width + mean, TWO_PI)
+        theta = wrap_positive(ch[0] * width + mean)
         comps.append({"theta": theta, "c_tt": max(var + noise, 1e-6), "weight": wm, "observation_ratio": obs_ratio})
     total = sum(c["weight"] for c in comps)
     comps = [c for c in comps if c["weight"] >= 1e-3 * total]

@@ -17,19 +17,12 @@ from collections.abc import Iterable, Iterator, Sequence
 import numpy as np
 import pandas as pd
 
+from bayes_cliff.angles import wrap_pi
 from bayes_cliff.errors import InputError, SettingsError
 
 #: the columns of :attr:`Trajectories.frame`, in order
 COLUMNS = ("person_id", "t", "x", "y", "speed", "heading")
 _FLOATS = COLUMNS[1:]
-
-
-def wrap_angle(a) -> np.ndarray:
-    """Angles [rad] wrapped to [-pi, pi)."""
-    a = np.asarray(a, dtype=np.float64)
-    w = np.mod(a + np.pi, 2 * np.pi) - np.pi
-    w = np.where(w >= np.pi, w - 2 * np.pi, w)
-    return np.where((a >= -np.pi) & (a < np.pi), a, w)  # values already in range stay bit-identical
 
 
 def track_bounds(person_id: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -59,7 +52,7 @@ def finite_difference_velocity(person_id, t, x, y) -> tuple[np.ndarray, np.ndarr
     dx, dy, dt = np.diff(x), np.diff(y), np.diff(t)
     with np.errstate(divide="ignore", invalid="ignore"):
         step_speed = np.hypot(dx, dy) / dt
-    step_heading = wrap_angle(np.arctan2(dy, dx))
+    step_heading = wrap_pi(np.arctan2(dy, dx))
     fwd = np.flatnonzero(same)  # rows with a next point in the same track
     speed[fwd] = step_speed[fwd]
     heading[fwd] = step_heading[fwd]
@@ -116,7 +109,7 @@ class Trajectories:
                 i = int(np.argmax(bad)) + 1
                 raise InputError(where, f"time {t[i]} s repeats for person {pid[i]}: t must be strictly increasing "
                                  "within a person", column="t")
-        cols["heading"] = wrap_angle(cols["heading"])
+        cols["heading"] = wrap_pi(cols["heading"])
         self._frame = pd.DataFrame(cols, columns=list(COLUMNS))
         self._starts, self._lengths = track_bounds(pid)
         self._ids = pid[self._starts] if len(pid) else np.zeros(0, np.int64)
@@ -293,7 +286,7 @@ class Trajectories:
         for c in ("x", "y", "speed"):
             out[c] = np.interp(at, axis, self._col(c))
         # unwrapping the whole column adds a constant multiple of 2 pi per track, which the final wrap removes
-        out["heading"] = wrap_angle(np.interp(at, axis, np.unwrap(self._col("heading"))))
+        out["heading"] = wrap_pi(np.interp(at, axis, np.unwrap(self._col("heading"))))
         return self._new(pd.DataFrame(out))
 
     def split_gaps(self, max_gap_s: float) -> Trajectories:

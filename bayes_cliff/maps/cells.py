@@ -28,9 +28,8 @@ from typing import NamedTuple
 import jax
 import numpy as np
 
+from bayes_cliff.angles import TWO_PI, wrap_positive
 from bayes_cliff.errors import DataWarning, SettingsError
-
-TWO_PI = 2.0 * np.pi
 
 #: default fewest moving samples for a cell to be fitted
 MIN_COUNT = 5
@@ -193,7 +192,7 @@ def clean_observations(x, y, heading, speed, *, source: str = "observations"):
         if n:
             warnings.warn(f"{source}: dropped {int(n)} of {len(x)} observation(s) {what}", DataWarning, stacklevel=3)
     keep = finite & ~negative & ~out_of_range
-    theta = np.mod(heading[keep], TWO_PI)
+    theta = wrap_positive(heading[keep])
     theta = np.where(theta >= TWO_PI, 0.0, theta)
     return x[keep], y[keep], theta, speed[keep]
 

@@ -22,10 +22,9 @@ import jax.numpy as jnp
 import numpy as np
 import pandas as pd
 
+from bayes_cliff.angles import TWO_PI, circular_mean, wrap_positive
 from bayes_cliff.atomic import atomic_path
 from bayes_cliff.errors import DataWarning, InputError
-
-TWO_PI = 2.0 * np.pi
 
 #: column names of the 11-column reference table, in file order
 TABLE_COLUMNS = (
@@ -34,15 +33,6 @@ TABLE_COLUMNS = (
 
 #: smallest eigenvalue a covariance may have after repair / fitting (rad², (m/s)²)
 COV_FLOOR = 1e-6
-
-
-def wrap_theta32(theta) -> np.ndarray:
-    """Headings [rad] wrapped to [0, 2π) such that they stay below 2π once stored as float32 (float64 out).
-
-    ``np.mod`` gives values just below 2π (e.g. 2π − 1e-15) that round to float32 2π (6.2831855 > 2π); those are 0.
-    """
-    theta = np.mod(np.asarray(theta, np.float64), TWO_PI)
-    return np.where(theta.astype(np.float32) >= TWO_PI, 0.0, theta)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -106,9 +96,7 @@ class CliffMap:
         if self.n_draws is None:
             return self
         theta = self.means[..., 0]
-        mean_theta = jnp.mod(jnp.arctan2(jnp.sin(theta).mean(0), jnp.cos(theta).mean(0)), TWO_PI)
-        # float32 mod can give 2π (tiny negative input) or a negative denormal (which XLA compares as 0)
-        mean_theta = jnp.where((mean_theta >= TWO_PI) | (mean_theta <= 0), 0.0, mean_theta)
+        mean_theta = wrap_positive(circular_mean(theta, axis=0))
         means = jnp.stack([mean_theta, self.means[..., 1].mean(0)], axis=-1)
         weights = self.weights.mean(0)
         weights = weights / jnp.maximum(weights.sum(-1, keepdims=True), 1e-30)
@@ -210,7 +198,7 @@ class CliffMap:
             row = int(np.flatnonzero(raw_w < 0)[0])
             raise InputError(source, "negative mixture weight", row=row + 1, column="weight (9)")
         weights[loc_of_row, slot] = raw_w
-        means[loc_of_row, slot, 0] = wrap_theta32(t["theta"].to_numpy())
+        means[loc_of_row, slot, 0] = wrap_positive(t["theta"].to_numpy())
         means[loc_of_row, slot, 1] = t["rho"].to_numpy()
         covs[loc_of_row, slot] = t[["c_tt", "c_tr", "c_rt", "c_rr"]].to_numpy().reshape(-1, 2, 2)
         mask[loc_of_row, slot] = True
@@ -281,7 +269,7 @@ class CliffMap:
 def _log_prob_at(weights, means, covs, mask, theta, rho, idx):
     from bayes_cliff.maps.distributions import swgmm
 
-    value = jnp.stack([jnp.mod(theta, TWO_PI), rho], -1)
+    value = jnp.stack([wrap_positive(theta), rho], -1)
     return swgmm(weights[idx], means[idx], covs[idx], mask[idx]).log_prob(value)
 
 

@@ -12,23 +12,11 @@ from jax import lax
 from numpyro.distributions import Categorical, Distribution, MixtureSameFamily, constraints
 from numpyro.distributions.util import lazy_property, promote_shapes, validate_sample
 
-TWO_PI = 2.0 * np.pi
+from bayes_cliff.angles import TWO_PI, wrap_pi, wrap_positive
+
 _LOG_2PI = float(np.log(TWO_PI))
 #: logit of a masked mixture slot: weight exp(-1e30) = 0, but finite (passes NumPyro's validation, no NaN)
 MASKED_LOGIT = -1e30
-
-
-def wrap_angle(x):
-    """Wrap angles [rad] into [-π, π)."""
-    return jnp.mod(x + jnp.pi, TWO_PI) - jnp.pi
-
-
-def wrap_positive(x):
-    """Wrap angles [rad] into [0, 2π)."""
-    out = jnp.mod(x, TWO_PI)
-    # float32 mod can round up to exactly 2π for tiny negative inputs, and returns a negative denormal as it is
-    # (which XLA compares as 0: "<= 0" catches it)
-    return jnp.where((out >= TWO_PI) | (out <= 0), 0.0, out)
 
 
 def cholesky_2x2(cov):
@@ -108,7 +96,7 @@ class SemiWrappedNormal(Distribution):
     @validate_sample
     def log_prob(self, value):
         d = jnp.asarray(value) - self.loc
-        d_theta, d_rho = wrap_angle(d[..., 0]), d[..., 1]
+        d_theta, d_rho = wrap_pi(d[..., 0]), d[..., 1]
         a, b, c = self.scale_tril[..., 0, 0], self.scale_tril[..., 1, 0], self.scale_tril[..., 1, 1]
         norm = -jnp.log(a) - jnp.log(c) - _LOG_2PI  # -½ log|Σ| - log 2π
 

@@ -44,12 +44,12 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
+from bayes_cliff.angles import TWO_PI, wrap_pi, wrap_positive
 from bayes_cliff.errors import DataWarning, SettingsError
 from bayes_cliff.maps.cells import CellObservations, RaggedCells, _ranges, numpy_rng, pack_rows, row_buckets
-from bayes_cliff.maps.cliffmap import COV_FLOOR, CliffMap, wrap_theta32
+from bayes_cliff.maps.cliffmap import COV_FLOOR, CliffMap
 from bayes_cliff.maps.priors import Priors
 
-TWO_PI = 2.0 * np.pi
 _LOG_2PI = float(np.log(TWO_PI))
 _DEAD_LOGW = -1e30
 #: smallest bucket (rows) for small data, so that small fits share a few compiled shapes
@@ -167,8 +167,7 @@ def sufficient_stats(values, mask, row_cell, params: EMParams, n_cells: int, win
     lps, devs = [], []
     for c in range(k):
         base, mu_t, mu_r, ia, ic, bc, v, h = (tab[:, c, i : i + 1] for i in range(8))
-        d_t = theta - mu_t
-        d_t = d_t - TWO_PI * jnp.floor(d_t * (1.0 / TWO_PI) + 0.5)  # wrap to [-π, π)
+        d_t = wrap_pi(theta - mu_t)
         d_r = rho - mu_r
         z1 = d_t * ia
         z2 = d_r * ic - z1 * bc
@@ -241,7 +240,7 @@ def m_step(stats: SuffStats, params: EMParams, prior: PriorArrays) -> EMParams:
     a_det = jnp.where(has, a_det, 1.0)
     d_t = jnp.where(has, (a_rr * b_t - a_tr * b_r) / a_det, 0.0)
     d_r = jnp.where(has, (a_tt * b_r - a_tr * b_t) / a_det, 0.0)
-    mu_t = jnp.mod(params.means[..., 0] + d_t, TWO_PI)
+    mu_t = wrap_positive(params.means[..., 0] + d_t)
     mu_r = params.means[..., 1] + d_r
     # scatter about the new mean: S = s2 − s1 δᵀ − δ s1ᵀ + n δ δᵀ
     denom = prior.nu + 3.0 + n
@@ -284,10 +283,6 @@ def log_posterior(values, mask, row_cell, params: EMParams, prior: PriorArrays, 
 
 
 # ------------------------------------------------------------------------------------------------ initialisation
-def _wrap_np(x):
-    return x - TWO_PI * np.floor(x / TWO_PI + 0.5)
-
-
 def kmeans_init(sub, sub_mask, rng: np.random.Generator, priors: Priors, lloyd_iters: int = 10):
     """k-means++ + Lloyd on the cylinder, vectorised over cells (NumPy): (hard-cluster stats, start params).
 
@@ -324,8 +319,8 @@ def kmeans_init(sub, sub_mask, rng: np.random.Generator, priors: Priors, lloyd_i
         new = np.einsum("cks,csd->ckd", hard, emb) / np.maximum(cnt, 1.0)
         cent = np.where(cnt > 0, new, cent)
     hard = assign(cent)
-    mu = np.stack([np.mod(np.arctan2(cent[..., 1], cent[..., 0]), TWO_PI), cent[..., 2] * scale], -1)
-    d = np.stack([_wrap_np(theta[:, None] - mu[..., 0:1]), rho[:, None] - mu[..., 1:2]], -1)  # (C, K, S, 2)
+    mu = np.stack([wrap_positive(np.arctan2(cent[..., 1], cent[..., 0])), cent[..., 2] * scale], -1)
+    d = np.stack([wrap_pi(theta[:, None] - mu[..., 0:1]), rho[:, None] - mu[..., 1:2]], -1)  # (C, K, S, 2)
     n = hard.sum(-1)
     s1 = np.einsum("cks,cksd->ckd", hard, d)
     s2 = np.einsum("cksd,ckse->ckde", hard[..., None] * d, d, optimize=True)
@@ -507,7 +502,7 @@ def to_cliffmap(cells: RaggedCells | CellObservations, params: EMParams, *, sour
     w = np.where(alive, w, 0.0)
     w = w / np.maximum(w.sum(1, keepdims=True), 1e-30)
     means = np.where(alive[..., None], means, 0.0)
-    means[..., 0] = wrap_theta32(means[..., 0])  # [0, 2π) also after the float32 cast below
+    means[..., 0] = wrap_positive(means[..., 0])  # [0, 2π) also after the float32 cast below
     covs = np.where(alive[..., None, None], covs, np.eye(2))
     f32 = partial(jnp.asarray, dtype=jnp.float32)
     return CliffMap(
@@ -597,7 +592,7 @@ def _np_e_step(x, w, mu, cov, alive, windings: int):
     k = len(w)
     ka = np.flatnonzero(alive)
     shifts = np.arange(-windings, windings + 1)
-    d_t = _wrap_np(x[None, :, 0] - mu[ka, 0:1])  # (Ka, n)
+    d_t = wrap_pi(x[None, :, 0] - mu[ka, 0:1])  # (Ka, n)
     d_r = x[None, :, 1] - mu[ka, 1:2]
     c = cov[ka]
     a = np.sqrt(c[:, 0, 0])[:, None]
@@ -645,7 +640,7 @@ def _np_m_step(n, s1, s2, count, w, mu, cov, alive, priors: Priors):
         c = (psi + scatter) / (nu + 3 + n[j])
         cov[j] = c + max(COV_FLOOR - np.linalg.eigvalsh(c)[0], 0) * np.eye(2)
         mu[j] = mu[j] + delta
-        mu[j, 0] = np.mod(mu[j, 0], TWO_PI)
+        mu[j, 0] = wrap_positive(mu[j, 0])
     return w, mu, cov, live
 
 

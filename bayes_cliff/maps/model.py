@@ -38,7 +38,8 @@ import numpyro
 import numpyro.distributions as dist
 from jax.scipy.special import gammaln, ndtr
 
-from bayes_cliff.maps.distributions import swgmm, wrap_positive
+from bayes_cliff.angles import TWO_PI, wrap_pi, wrap_positive
+from bayes_cliff.maps.distributions import swgmm
 from bayes_cliff.maps.priors import Priors
 
 
@@ -61,7 +62,6 @@ def _repair_numpyro_submodules() -> None:
 
 _repair_numpyro_submodules()
 
-TWO_PI = 2.0 * np.pi
 _LOG_2PI = float(np.log(TWO_PI))
 _MASKED_LOGW = -1e30  # log-weight of an unused slot: exp() is 0 and no inf − inf
 
@@ -168,7 +168,7 @@ def _fast_forward(weights, mu_theta, mu_rho, tril, theta, rho, mask, slots, wind
     const = logw + jnp.log(a) + jnp.log(c) - _LOG_2PI  # (C, K)
     q, d_theta, d_rho = [], [], []
     for k in range(weights.shape[-1]):
-        dt0 = jnp.mod(theta - mu_theta[:, k, None] + jnp.pi, TWO_PI) - jnp.pi
+        dt0 = wrap_pi(theta - mu_theta[:, k, None])
         dr = rho - mu_rho[:, k, None]
         u2 = c[:, k, None] * dr
         base = b[:, k, None] * dr

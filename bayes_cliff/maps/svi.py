@@ -34,9 +34,10 @@ from numpyro.infer.initialization import init_to_uniform
 from numpyro.infer.util import constrain_fn, log_density, potential_energy, unconstrain_fn
 from tqdm.auto import tqdm
 
+from bayes_cliff.angles import TWO_PI, wrap_pi, wrap_positive
 from bayes_cliff.errors import DataWarning, SettingsError
 from bayes_cliff.maps.cells import pack_rows
-from bayes_cliff.maps.cliffmap import COV_FLOOR, TWO_PI, CliffMap, repair_covariances
+from bayes_cliff.maps.cliffmap import COV_FLOOR, CliffMap, repair_covariances
 from bayes_cliff.maps.model import (
     LATENT_SITES,
     Bucket,
@@ -111,7 +112,7 @@ def init_values(init: CliffMap, counts, priors: Priors) -> tuple[dict, jnp.ndarr
         "mu_rho": jnp.asarray(rho.T, jnp.float32),
         "precision_tril": jnp.swapaxes(cov_to_precision_tril(jnp.asarray(c, jnp.float32)), 0, 1),
     }
-    return sites, jnp.asarray(np.mod(theta_ref, TWO_PI), jnp.float32), active
+    return sites, jnp.asarray(wrap_positive(theta_ref), jnp.float32), active
 
 
 def initial_scales(sites: dict, counts, priors: Priors) -> dict:
@@ -434,7 +435,7 @@ def centre_angles(theta, sample_axes=(0, 1)):
     """Unwrap angles [rad] to within ±π of their circular mean over ``sample_axes`` (numpy, same shape)."""
     theta = np.asarray(theta, np.float64)
     mean = np.arctan2(np.sin(theta).mean(sample_axes, keepdims=True), np.cos(theta).mean(sample_axes, keepdims=True))
-    return mean + np.mod(theta - mean + np.pi, TWO_PI) - np.pi
+    return mean + wrap_pi(theta - mean)
 
 
 def fit_nuts(

@@ -14,7 +14,8 @@ from __future__ import annotations
 
 import numpy as np
 
-TWO_PI = 2.0 * np.pi
+from bayes_cliff.angles import TWO_PI, wrap_positive
+
 _COMPASS = ((0.0, "E"), (np.pi / 2, "N"), (np.pi, "W"), (1.5 * np.pi, "S"))
 
 
@@ -124,7 +125,7 @@ def map(  # noqa: A001 - the public name is bayes_cliff.plot.maps.map
     if len(loc):
         u = scale * rho[loc, slot] * np.cos(theta[loc, slot])
         v = scale * rho[loc, slot] * np.sin(theta[loc, slot])
-        colours = _colormap(colormap)(np.mod(theta[loc, slot], TWO_PI) / TWO_PI)
+        colours = _colormap(colormap)(wrap_positive(theta[loc, slot]) / TWO_PI)
         colours[:, 3] = 0.25 + 0.75 * np.clip(w[loc, slot], 0, 1)
         order = np.argsort(w[loc, slot])  # heavy components on top
         ax.quiver(centres[loc[order], 0], centres[loc[order], 1], u[order], v[order], color=colours[order],
@@ -244,11 +245,11 @@ def cell(
         im = ax.pcolormesh(theta, rho, dens, cmap=colormap or "magma", norm=norm, shading="gouraud", rasterized=True)
         fig.colorbar(im, ax=ax, label="density [1/(rad·m/s)]", pad=0.02)
         if obs is not None and len(obs):
-            ax.scatter(np.mod(obs[:, 0], TWO_PI), obs[:, 1], s=point_size, c="#9ad0ff", alpha=point_alpha, linewidths=0,
+            ax.scatter(wrap_positive(obs[:, 0]), obs[:, 1], s=point_size, c="#9ad0ff", alpha=point_alpha, linewidths=0,
                        label="observations", rasterized=True)
         for (t0, r0), wk in zip(mu, w, strict=True):
-            ax.plot(np.mod(t0, TWO_PI), r0, marker="+", ms=12, mew=2, color="white")
-            ax.annotate(f"w = {wk:.2f}", (np.mod(t0, TWO_PI), r0), xytext=(7, 7), textcoords="offset points",
+            ax.plot(wrap_positive(t0), r0, marker="+", ms=12, mew=2, color="white")
+            ax.annotate(f"w = {wk:.2f}", (wrap_positive(t0), r0), xytext=(7, 7), textcoords="offset points",
                         color="white", fontsize=8)
         ax.set_xlim(0, TWO_PI)
         ax.set_ylim(0, rho_max)

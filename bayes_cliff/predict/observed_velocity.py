@@ -12,7 +12,7 @@ from __future__ import annotations
 import jax.numpy as jnp
 import numpy as np
 
-TWO_PI = 2.0 * np.pi
+from bayes_cliff.angles import TWO_PI, _xp, circular_mean
 
 #: width of the Gaussian weighting [observed points]
 SIGMA = 1.5
@@ -25,19 +25,6 @@ def gaussian_weights(n: int, sigma: float = SIGMA) -> np.ndarray:
     j = np.arange(n, 0, -1, dtype=np.float64)  # n, n-1, ..., 1
     g = np.exp(-(j**2) / (2.0 * sigma**2))
     return g / g.sum()
-
-
-def _xp(*arrays):
-    """numpy for numpy inputs (keeps float64 on the host), jax.numpy otherwise."""
-    return np if all(isinstance(a, np.ndarray | float | int) for a in arrays) else jnp
-
-
-def circular_mean(theta, weights, axis: int = -1):
-    """Weighted circular mean [rad, in [0, 2π)] of angles ``theta`` [rad] along ``axis``."""
-    xp = _xp(theta, weights)
-    s = xp.sum(weights * xp.sin(theta), axis=axis)
-    c = xp.sum(weights * xp.cos(theta), axis=axis)
-    return xp.mod(xp.arctan2(s, c), TWO_PI)
 
 
 def observed_velocity(speed, heading, sigma: float = SIGMA):

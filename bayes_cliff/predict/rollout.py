@@ -42,10 +42,10 @@ import numpyro.distributions as dist
 from numpyro import handlers
 from numpyro.contrib.control_flow import scan
 
+from bayes_cliff.angles import TWO_PI, wrap_positive
 from bayes_cliff.maps.cliffmap import CliffMap, repair_covariances
 from bayes_cliff.predict.neighbours import GridIndex, bucket
 
-TWO_PI = 2.0 * np.pi
 SELECT_RULES = ("ratio", "nearest")
 SPEED_RULES = ("observed", "sampled", "blend")
 
@@ -163,7 +163,7 @@ def blend_heading(theta, theta_s, beta):
     d2 = delta * delta
     lam = jnp.where(d2 > 0, jnp.exp(-beta * jnp.where(d2 > 0, d2, 1.0)), 1.0)
     rot = jnp.arctan2(lam * jnp.sin(d), (1.0 - lam) + lam * jnp.cos(d))
-    out = jnp.mod(theta + rot, TWO_PI)
+    out = wrap_positive(theta + rot)
     return jnp.where((out >= TWO_PI) | (out <= 0), 0.0, out), lam
 
 
@@ -198,7 +198,7 @@ def cliff_program(xy0, speed0, heading0, draw, rmap: RolloutMap | None, *, n_ste
     Returns ``(xy (T, N, 2) [m], heading (T, N) [rad], alive (T, N) bool)``; state 0 is the start position.
     """
     n = xy0.shape[0]
-    heading0 = jnp.mod(heading0, TWO_PI)
+    heading0 = wrap_positive(heading0)
     # float32 mod of a tiny negative angle rounds up to 2π, and of a negative denormal returns it (XLA compares
     # denormals as 0, so "< 0" misses it; "<= 0" catches it and leaves 0 as it is)
     heading0 = jnp.where((heading0 >= TWO_PI) | (heading0 <= 0), 0.0, heading0)
@@ -216,7 +216,7 @@ def cliff_program(xy0, speed0, heading0, draw, rmap: RolloutMap | None, *, n_ste
                     comp = numpyro.sample("component", dist.Categorical(probs=_rows(rmap.weights, row)))
                     mean, tril = _component(rmap, row, comp)
                     v = numpyro.sample("velocity", dist.MultivariateNormal(mean, scale_tril=tril))
-            theta_s = jnp.mod(v[:, 0], TWO_PI)
+            theta_s = wrap_positive(v[:, 0])
             blended, lam = blend_heading(heading, theta_s, beta)
             new_heading = jnp.where(alive_now, blended, heading)
             if speed_rule == "sampled":

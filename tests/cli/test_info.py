@@ -3,16 +3,14 @@
 from __future__ import annotations
 
 import json
-from pathlib import Path
 
 import pytest
 
 from bayes_cliff.cli import main as cli
+from tests.conftest import FIXTURES, need
 
-from .conftest import need
-
-FORMATS = Path(__file__).parent / "data" / "formats"
-BAD = Path(__file__).parent / "data" / "bad"
+FORMATS = FIXTURES / "formats"
+BAD = FIXTURES / "bad"
 
 
 @pytest.fixture

@@ -203,7 +203,7 @@ def test_paper_model_toml_and_cli(tmp_path, tracks):
 
     from bayes_cliff.cli import train_lstm
 
-    paper = Path(__file__).resolve().parents[1] / "models" / "lstm-atc-paper.toml"
+    paper = Path(__file__).resolve().parents[2] / "models" / "lstm-atc-paper.toml"
     s = config.section(config.load(paper), "lstm", lstm.LSTMSettings(), str(paper)).check()
     assert (s.hidden_size, s.learning_rate, s.observe, s.dt, s.horizon) == (128, 0.003, 3, 1.0, 60.0)
 

@@ -9,7 +9,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from bayes_cliff.maps.distributions import SemiWrappedNormal, swgmm, wrap_angle, wrap_positive
+from bayes_cliff.angles import wrap_pi as wrap_angle
+from bayes_cliff.angles import wrap_positive
+from bayes_cliff.maps.distributions import SemiWrappedNormal, swgmm
 
 TWO_PI = 2 * np.pi
 #: RBG keys: the same statistics as threefry, but far cheaper to compile on CPU (test time)

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import dataclasses
 import warnings
-from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -13,10 +12,9 @@ import pytest
 
 from bayes_cliff.errors import DataWarning, InputError
 from bayes_cliff.maps import cliffmap as cm
+from tests.conftest import FIXTURES, need
 
-from .conftest import need
-
-MAPS = Path(__file__).parent / "data" / "maps"
+MAPS = FIXTURES / "maps"
 
 
 def test_two_locations_table_parsed_by_hand():

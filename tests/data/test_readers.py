@@ -5,7 +5,6 @@ from __future__ import annotations
 import shutil
 import time
 import warnings
-from pathlib import Path
 
 import numpy as np
 import pandas as pd
@@ -14,11 +13,10 @@ import pytest
 from bayes_cliff.data import readers
 from bayes_cliff.data.readers import read, read_background
 from bayes_cliff.errors import DataWarning, InputError, SettingsError
+from tests.conftest import FIXTURES, need
 
-from .conftest import need
-
-FORMATS = Path(__file__).parent / "data" / "formats"
-BAD = Path(__file__).parent / "data" / "bad"
+FORMATS = FIXTURES / "formats"
+BAD = FIXTURES / "bad"
 
 
 def quiet_read(path, fmt):

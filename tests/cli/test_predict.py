@@ -17,8 +17,7 @@ from bayes_cliff.errors import DataWarning, SettingsError
 from bayes_cliff.evaluate.metrics import evaluate
 from bayes_cliff.maps.cliffmap import CliffMap, write_csv
 from bayes_cliff.predict.methods import PRESETS, predict, resolve_settings
-
-from .conftest import need
+from tests.conftest import need
 
 # 2 people predicted x 4 samples x 8 steps: the shapes of tests/test_rollout.py, so the compilation is shared
 KW = dict(dt=1.0, horizon=7.0, samples=4, observe=3, beta=1.0, radius=1.0)

@@ -17,8 +17,7 @@ from bayes_cliff.data.readers import Background  # noqa: E402
 from bayes_cliff.data.trajectories import Trajectories  # noqa: E402
 from bayes_cliff.maps.cliffmap import CliffMap  # noqa: E402
 from bayes_cliff.plot import maps as plot
-
-from .conftest import need  # noqa: E402
+from tests.conftest import need  # noqa: E402
 
 TWO_PI = 2 * np.pi
 

@@ -148,7 +148,7 @@ def test_default_model_file_is_the_defaults():
 
     from bayes_cliff.data.paths import shared_data_dir  # noqa: F401  (import check only)
 
-    toml = Path(__file__).resolve().parents[1] / "models" / "default.toml"
+    toml = Path(__file__).resolve().parents[2] / "models" / "default.toml"
     assert settings(str(toml)) == Settings(GridSettings(), Priors(), FitSettings())
 
 

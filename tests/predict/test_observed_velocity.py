@@ -7,7 +7,8 @@ import math
 import jax.numpy as jnp
 import numpy as np
 
-from bayes_cliff.predict.observed_velocity import circular_mean, gaussian_weights, observed_velocity
+from bayes_cliff.angles import circular_mean
+from bayes_cliff.predict.observed_velocity import gaussian_weights, observed_velocity
 
 
 def test_weights_as_the_reference_computes_them():

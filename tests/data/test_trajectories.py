@@ -7,7 +7,8 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from bayes_cliff.data.trajectories import COLUMNS, Trajectories, finite_difference_velocity, wrap_angle
+from bayes_cliff.angles import wrap_pi as wrap_angle
+from bayes_cliff.data.trajectories import COLUMNS, Trajectories, finite_difference_velocity
 from bayes_cliff.errors import InputError, SettingsError
 
 
@@ -259,8 +260,7 @@ def test_concat(three):
 @pytest.mark.realdata
 def test_moving_matches_the_reference_counts(data_dir):
     from bayes_cliff.data.readers import read
-
-    from .conftest import need
+    from tests.conftest import need
 
     need(data_dir / "atc" / "atc-1024-9_test.csv")
     test = read(str(data_dir / "atc" / "atc-1024-*_test.csv"), "atc-1hz").min_duration(60)
