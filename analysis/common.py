@@ -16,7 +16,6 @@ import argparse
 import dataclasses
 import functools
 import sys
-import warnings
 import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -27,11 +26,12 @@ import numpy as np
 import pandas as pd
 
 from analysis.runner import Context, PaperSettings, StageResult, fingerprint, make_context, write_tables
+from bayes_cliff.plot.background import draw_background as _draw_background
+from bayes_cliff.plot.kl import cell_squares
+from bayes_cliff.plot.style import COLORS, LABELS
+from bayes_cliff.plot.style import save_figure as _save_figure
 
-#: colours of the methods in every figure (the paper's: CLiFF-LHMP blue, LSTM orange)
-COLORS = {"cliff": "#1f6fb4", "lstm": "#f28e1c", "cvm": "#7f7f7f", "observed": "#2ca02c", "truth": "#d62728",
-          "posterior": "#6a3d9a", "point": "#1f6fb4"}
-LABELS = {"cliff": "CLiFF-LHMP", "lstm": "LSTM", "cvm": "CVM"}
+__all__ = ["COLORS", "LABELS", "cell_squares"]  # the one palette and cell drawer of bayes_cliff.plot, re-exported
 
 ATC_TRAIN = "atc/atc-1024-*_train.csv"
 ATC_TEST = "atc/atc-1024-*_test.csv"
@@ -96,7 +96,7 @@ def load_data(ctx: Context) -> Data:
 
 
 def _pool_and_test(train, test, s: PaperSettings, seed_tag: str):
-    from bayes_cliff.predict import lstm
+    from bayes_cliff.prediction import lstm
 
     long_train = train.min_duration(s.min_duration)
     pool = lstm.training_candidates(long_train, s.lstm_settings())
@@ -113,7 +113,8 @@ def _pool_and_test(train, test, s: PaperSettings, seed_tag: str):
 
 
 def _load_atc(ctx: Context, root: Path) -> Data:
-    from bayes_cliff.data.readers import read, read_background
+    from bayes_cliff.data.background import read_background
+    from bayes_cliff.data.readers import read
 
     s = ctx.settings
     train = read(str(root / ATC_TRAIN), format="atc-1hz")
@@ -210,11 +211,10 @@ def _base(ctx: Context) -> dict[str, Any]:
 
 
 def map_settings(ctx: Context, n: int, repetition: int, engine: str | None = None, **extra) -> dict[str, Any]:
-    from bayes_cliff.maps.priors import Priors
-
+    """The cache key of a map: the fit configuration it receives (``PaperSettings.fit_config``) and the draw."""
     s = ctx.settings
     return {**_base(ctx), "what": "map", "n": int(n), "repetition": int(repetition), "engine": engine or s.engine,
-            "resolution": s.resolution, "radius": s.radius, "priors": dataclasses.asdict(Priors()), **extra}
+            "config": s.fit_config(), **extra}
 
 
 def fit_map(ctx: Context, n: int, repetition: int):
@@ -225,10 +225,8 @@ def fit_map(ctx: Context, n: int, repetition: int):
     settings = map_settings(ctx, n, repetition)
 
     def compute():
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            return bc.fit(training_set(ctx, n, repetition), resolution=s.resolution, radius=s.radius,
-                          engine=s.engine, key=key(s.seed, "fit", repetition, n), progress=False)
+        return bc.fit(training_set(ctx, n, repetition), config=s.fit_config(), key=key(s.seed, "fit", repetition, n),
+                      progress=False)
 
     return ctx.cache.get(f"map-{s.engine}-N{n}-r{repetition}", settings, compute, kind="map")
 
@@ -239,24 +237,23 @@ def lstm_settings_dict(ctx: Context, n: int, repetition: int) -> dict[str, Any]:
 
 
 def train_lstm(ctx: Context, n: int, repetition: int):
-    """The LSTM trained on the same nested draw as the map, cached (``bayes_cliff.predict.lstm.TrainedLSTM``)."""
-    from bayes_cliff.predict import lstm
+    """The LSTM trained on the same nested draw as the map, cached (``bayes_cliff.prediction.lstm.TrainedLSTM``)."""
+    from bayes_cliff.prediction import lstm
 
     s = ctx.settings
 
     def compute():
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            return lstm.train(training_set(ctx, n, repetition), s.lstm_settings(),
-                              key=key(s.seed, "lstm", repetition, n), progress=ctx.progress)
+        return lstm.train(training_set(ctx, n, repetition), s.lstm_settings(),
+                          key=key(s.seed, "lstm", repetition, n), progress=ctx.progress)
 
     return ctx.cache.get(f"lstm-N{n}-r{repetition}", lstm_settings_dict(ctx, n, repetition), compute, kind="lstm")
 
 
 def predict_kwargs(ctx: Context) -> dict[str, Any]:
-    """The rollout protocol: the preset, with the run's horizon (the quick run shortens it) and sample count."""
+    """What every ``bc.predict`` of the run receives (and its cache key hashes): the preset's name, the mode and
+    the complete ``PredictSettings`` (``PaperSettings.predict_settings``: the run's horizon, samples, ...)."""
     s = ctx.settings
-    return {"preset": s.preset, "mode": s.mode, "horizon": s.horizon, "samples": s.samples}
+    return {"preset": s.preset, "mode": s.mode, "settings": s.predict_settings()}
 
 
 def eval_settings(ctx: Context, **what) -> dict[str, Any]:
@@ -266,14 +263,12 @@ def eval_settings(ctx: Context, **what) -> dict[str, Any]:
 
 
 def evaluate(pred, ctx: Context):
-    """``bayes_cliff.evaluate`` of predictions on the test tracks, one row per (method, horizon_s)."""
+    """``bayes_cliff.evaluation`` of predictions on the test tracks, one row per (method, horizon_s)."""
     import bayes_cliff as bc
 
     s = ctx.settings
     horizons = [k * s.dt for k in range(1, int(round(s.horizon / s.dt)) + 1)]
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        table = bc.evaluate(pred, ctx.data.test, horizons=horizons)
+    table = bc.evaluate(pred, ctx.data.test, horizons=horizons)
     return pd.DataFrame(table).reset_index(drop=True)
 
 
@@ -281,10 +276,8 @@ def predict_cliff(ctx: Context, cmap, repetition: int, n: int, **overrides):
     import bayes_cliff as bc
 
     s = ctx.settings
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        return bc.predict(cmap, ctx.data.test, method="cliff", key=key(s.seed, "predict", repetition, n),
-                          **{**predict_kwargs(ctx), **overrides})
+    return bc.predict(cmap, ctx.data.test, method="cliff", key=key(s.seed, "predict", repetition, n),
+                      **{**predict_kwargs(ctx), **overrides})
 
 
 def cliff_metrics(ctx: Context, n: int, repetition: int) -> pd.DataFrame:
@@ -307,9 +300,7 @@ def lstm_metrics(ctx: Context, n: int, repetition: int) -> pd.DataFrame:
 
     def compute():
         model = train_lstm(ctx, n, repetition)
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            pred = bc.predict(model, ctx.data.test, method="lstm", **predict_kwargs(ctx))
+        pred = bc.predict(model, ctx.data.test, method="lstm", **predict_kwargs(ctx))
         return evaluate(pred, ctx)
 
     table = ctx.cache.get(f"metrics-lstm-N{n}-r{repetition}", settings, compute, kind="frame")
@@ -324,10 +315,8 @@ def cvm_metrics(ctx: Context, repetition: int) -> pd.DataFrame:
     settings = eval_settings(ctx, what="metrics-cvm", repetition=repetition)
 
     def compute():
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            pred = bc.predict(None, ctx.data.test, method="cvm", key=key(s.seed, "predict-cvm", repetition),
-                              **predict_kwargs(ctx))
+        pred = bc.predict(None, ctx.data.test, method="cvm", key=key(s.seed, "predict-cvm", repetition),
+                          **predict_kwargs(ctx))
         return evaluate(pred, ctx)
 
     return ctx.cache.get(f"metrics-cvm-r{repetition}", settings, compute, kind="frame").assign(repetition=repetition)
@@ -362,10 +351,7 @@ def pm(mean: float, std: float, digits: int = 2) -> str:
 
 
 def style():
-    """A clean, readable matplotlib style for every figure of the report."""
-    import matplotlib
-
-    matplotlib.use("Agg", force=False)
+    """pyplot with the report's style (rcParams: fonts, grid, no top/right spines); the backend is the CLI's."""
     import matplotlib.pyplot as plt
 
     plt.rcParams.update({
@@ -376,42 +362,20 @@ def style():
     return plt
 
 
-def draw_background(ax, background, alpha: float = 0.75):
-    """The dataset's background image under a plot (row 0 of the image at the top, ``extent`` in metres)."""
-    if background is None:
-        return ax
-    image = np.asarray(background.image)
-    ax.imshow(image, extent=background.extent, origin="upper", cmap="gray" if image.ndim == 2 else None,
-              alpha=alpha, zorder=0, interpolation="antialiased")
-    ax.set_xlim(background.extent[0], background.extent[1])
-    ax.set_ylim(background.extent[2], background.extent[3])
-    ax.set_aspect("equal")
-    ax.grid(False)
+def draw_background(ax, background, alpha: float = 0.55):
+    """The dataset's floor plan under a panel (:func:`bayes_cliff.plot.background.draw_background`, in grey),
+    limits set to its extent."""
+    _draw_background(ax, background, alpha=alpha, fit=True)
     return ax
 
 
-def cell_squares(ax, x, y, values, resolution: float, *, cmap="viridis", norm=None, zorder: int = 2):
-    """Grid cells as coloured squares of side ``resolution`` [m] (a PatchCollection; returns it for a colorbar)."""
-    from matplotlib.collections import PatchCollection
-    from matplotlib.patches import Rectangle
-
-    h = resolution / 2
-    rects = [Rectangle((xi - h, yi - h), resolution, resolution) for xi, yi in zip(x, y, strict=True)]
-    pc = PatchCollection(rects, cmap=cmap, norm=norm, zorder=zorder, linewidths=0)
-    pc.set_array(np.asarray(values, np.float64))
-    ax.add_collection(pc)
-    return pc
-
-
 def save_figure(fig, ctx: Context, name: str) -> str:
-    """Save ``figures/<name>.png`` (and ``.pdf``) atomically; return the path relative to the out folder."""
+    """Save ``figures/<name>.png`` and ``.pdf`` (:func:`bayes_cliff.plot.style.save_figure`: atomic); return the path
+    relative to the out folder."""
     import matplotlib.pyplot as plt
 
-    from bayes_cliff.atomic import atomic_path
-
     for suffix in (".png", ".pdf"):
-        with atomic_path(ctx.figures / f"{name}{suffix}") as tmp:
-            fig.savefig(tmp, format=suffix[1:])
+        _save_figure(fig, ctx.figures / f"{name}{suffix}", close=False)
     plt.close(fig)
     return f"figures/{name}.png"
 

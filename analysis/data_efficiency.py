@@ -11,13 +11,9 @@ figure: ADE and FDE against N, shaded one std.
 from __future__ import annotations
 
 import sys
-from pathlib import Path
 
 import numpy as np
 import pandas as pd
-
-if __package__ in (None, ""):  # run as a file: make `analysis` importable
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from analysis import common
 from analysis.runner import Context, StageResult

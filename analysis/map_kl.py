@@ -75,7 +75,7 @@ def pretty(summary: pd.DataFrame) -> pd.DataFrame:
 
 
 def figure(datasets: list[tuple[int, int, object]], ctx: Context) -> str:
-    from bayes_cliff.maps.kl import heatmap
+    from bayes_cliff.plot.kl import heatmap
 
     plt = common.style()
     background = ctx.data.background

@@ -12,7 +12,6 @@ the map has something to say; U-turns excluded), the longest walks, no two start
 from __future__ import annotations
 
 import sys
-import warnings
 
 import numpy as np
 import pandas as pd
@@ -68,11 +67,8 @@ def run(ctx: Context) -> StageResult:
     sub = test.select(ids)
     cmap = common.fit_map(ctx, n, 0)
     model = common.train_lstm(ctx, n, 0)
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        cliff = bc.predict(cmap, sub, method="cliff", key=common.key(s.seed, "qualitative"),
-                           **common.predict_kwargs(ctx))
-        lstm = bc.predict(model, sub, method="lstm", **common.predict_kwargs(ctx))
+    cliff = bc.predict(cmap, sub, method="cliff", key=common.key(s.seed, "qualitative"), **common.predict_kwargs(ctx))
+    lstm = bc.predict(model, sub, method="lstm", **common.predict_kwargs(ctx))
     plt = common.style()
     bg = ctx.data.background
     n_pan = len(ids)

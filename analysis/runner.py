@@ -21,6 +21,7 @@ Caching (so that a rerun after a crash resumes)
 from __future__ import annotations
 
 import dataclasses
+import functools
 import hashlib
 import importlib
 import json
@@ -57,37 +58,64 @@ LIBRARIES = ("bayes_cliff", "jax", "jaxlib", "numpyro", "arviz", "xarray", "pand
 # settings
 
 
+@functools.cache
+def _protocol() -> dict[str, Any]:
+    """The paper's protocol as the objects the computations receive: the ``atc-paper`` preset
+    (``models/atc-paper.toml``: ``[rollout]``, ``[grid]``, ``[priors]``) and ``models/lstm-atc-paper.toml``'s
+    ``[lstm]``."""
+    from bayes_cliff import config
+    from bayes_cliff.prediction.settings import PRESETS
+
+    atc = config.check(config.load("atc-paper"), "models/atc-paper.toml")
+    lstm = config.table(config.load("lstm-atc-paper"), "lstm", source="models/lstm-atc-paper.toml").check()
+    return {"rollout": PRESETS["atc-paper"], "mode": PRESETS.mode("atc-paper"), "grid": atc["grid"],
+            "priors": atc["priors"], "lstm": lstm}
+
+
+def _from(table: str, name: str | None = None, convert=None):
+    """A field whose default is ``name`` of the protocol's ``table`` (:func:`_protocol`), read when first needed."""
+    def default():
+        value = _protocol()[table] if name is None else getattr(_protocol()[table], name)
+        return convert(value) if convert else value
+
+    return field(default_factory=default)
+
+
 @dataclass(frozen=True)
 class PaperSettings:
     """Everything a paper run depends on (units in the comments). ``quick()`` and ``full()`` are the two presets.
 
-    The evaluation protocol is the paper's (ATC, tracks >= ``min_duration`` for training and testing, 1 m grid,
-    r_s 1 m, beta 1, dt 1 s, 20 samples, horizon 60 s, preset ``atc-paper``); our ATC copy is 1 Hz, so the
-    observation window is ``observe`` = 3 points (about 3 s) instead of 8 points at 2.5 Hz (3.2 s).
+    The evaluation protocol is the paper's and is *read*, not repeated: the defaults of the protocol's fields come
+    from the ``atc-paper`` preset (``models/atc-paper.toml``: ATC, tracks >= ``min_duration`` for training and
+    testing, 1 m grid, r_s 1 m, beta 1, dt 1 s, 20 samples, horizon 60 s) and from ``models/lstm-atc-paper.toml``
+    (hidden size 128, learning rate 0.003). Our ATC copy is 1 Hz, so the observation window is ``observe`` = 3
+    points (about 3 s) instead of 8 points at 2.5 Hz (3.2 s). The computations receive the objects of
+    :meth:`predict_settings`, :meth:`lstm_settings`, :meth:`grid_settings` and :meth:`priors`, and the cache keys
+    hash those same objects.
     """
 
     quick_run: bool = False  # set by quick()
     seed: int = 0
     sizes: tuple[int, ...] = (100, 200, 300, 400, 500, 600, 700, 800, 900, 1000)  # training tracks N
     repetitions: int = 5  # random (nested) draws per N
-    min_duration: float = 60.0  # [s] tracks used for training and testing
-    horizon: float = 60.0  # [s] maximum prediction horizon
-    horizons: tuple[float, ...] = (10.0, 20.0, 30.0, 40.0, 50.0, 60.0)  # [s] reported horizons
+    min_duration: float = _from("rollout", "min_duration")  # [s] tracks used for training and testing
+    horizon: float = _from("rollout", "horizon")  # [s] maximum prediction horizon
+    horizons: tuple[float, ...] = _from("rollout", "report_horizons", tuple)  # [s] reported horizons
     horizon_sizes: tuple[int, ...] = (200, 600, 1000)  # N shown in the horizon figure
     kl_pairs: tuple[tuple[int, int], ...] = ((1000, 100), (200, 100), (600, 500), (1000, 900))  # (N_p, N_q)
     kl_samples: int = 2000  # Monte Carlo draws per cell
-    resolution: float = 1.0  # [m] map grid
-    radius: float = 1.0  # [m] gathering radius of the map fit
+    resolution: float = _from("grid", "resolution")  # [m] map grid
+    radius: float = _from("rollout", "radius")  # [m] gathering radius of the map fit (= r_s)
     engine: str = "em"  # map fit of the sweep
     preset: str = "atc-paper"  # rollout protocol
-    mode: str = "default"  # rollout rules ("reference": the published code's quirks)
-    samples: int = 20  # rollouts per person
-    observe: int = 3  # observed points (1 Hz: ~3 s)
-    dt: float = 1.0  # [s] prediction step
+    mode: str = _from("mode")  # rollout rules ("reference": the published code's quirks)
+    samples: int = _from("rollout", "samples")  # rollouts per person
+    observe: int = _from("lstm", "observe")  # observed points (1 Hz: ~3 s), rollouts and LSTM alike
+    dt: float = _from("rollout", "dt")  # [s] prediction step
     test_limit: int = 0  # 0 = every test track; else the first k (by id) of them
-    lstm_hidden: int = 128  # paper
-    lstm_learning_rate: float = 0.003  # paper
-    lstm_batch_size: int = 64
+    lstm_hidden: int = _from("lstm", "hidden_size")  # paper
+    lstm_learning_rate: float = _from("lstm", "learning_rate")  # paper
+    lstm_batch_size: int = _from("lstm", "batch_size")
     lstm_max_steps: int = 1200  # fixed budget + early stopping, the same for every N (fits the 2 h budget here)
     lstm_eval_every: int = 50
     lstm_patience: int = 6
@@ -153,10 +181,10 @@ class PaperSettings:
         return _canonical(dataclasses.asdict(self))
 
     def lstm_settings(self):
-        """The :class:`bayes_cliff.predict.lstm.LSTMSettings` of the sweep (paper: hidden 128, lr 0.003)."""
-        from bayes_cliff.predict.lstm import LSTMSettings
-
-        return LSTMSettings(
+        """The :class:`bayes_cliff.prediction.lstm.LSTMSettings` of the sweep: ``models/lstm-atc-paper.toml`` with this
+        run's window, horizon, model size and step budget."""
+        return dataclasses.replace(
+            _protocol()["lstm"],
             observe=self.observe,
             dt=self.dt,
             horizon=self.horizon,
@@ -167,6 +195,29 @@ class PaperSettings:
             eval_every=self.lstm_eval_every,
             patience=self.lstm_patience,
         ).check()
+
+    def predict_settings(self):
+        """The :class:`bayes_cliff.prediction.settings.PredictSettings` every rollout of the run receives: the preset
+        with this run's window, step, horizon, sample count and minimum duration."""
+        from bayes_cliff.prediction.settings import resolve_settings
+
+        return resolve_settings(self.preset, observe=self.observe, dt=self.dt, horizon=self.horizon,
+                                samples=self.samples, min_duration=self.min_duration)
+
+    def grid_settings(self):
+        """The :class:`bayes_cliff.maps.fit.GridSettings` of every map fit: the preset's ``[grid]`` with this run's
+        resolution and radius."""
+        return dataclasses.replace(_protocol()["grid"], resolution=self.resolution, radius=self.radius)
+
+    def priors(self):
+        """The :class:`bayes_cliff.maps.priors.Priors` of every map fit (the preset's ``[priors]``)."""
+        return _protocol()["priors"]
+
+    def fit_config(self) -> dict[str, dict[str, Any]]:
+        """The model configuration ``bc.fit(config=...)`` receives: :meth:`grid_settings`, :meth:`priors` and the
+        engine, as tables."""
+        return {"grid": dataclasses.asdict(self.grid_settings()), "priors": dataclasses.asdict(self.priors()),
+                "fit": {"engine": self.engine}}
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -247,25 +298,25 @@ def _load_datatree(path):
 
 
 def _save_map(value, path):
-    from bayes_cliff.maps.cliffmap import write
+    from bayes_cliff.maps.io import write
 
     write(value, path)  # atomic itself
 
 
 def _load_map(path):
-    from bayes_cliff.maps.cliffmap import read
+    from bayes_cliff.maps.io import read
 
     return read(path)
 
 
 def _save_lstm(value, path):
-    from bayes_cliff.predict.lstm import save
+    from bayes_cliff.prediction.lstm import save
 
     save(value, path)  # atomic itself
 
 
 def _load_lstm(path):
-    from bayes_cliff.predict.lstm import load
+    from bayes_cliff.prediction.lstm import load
 
     return load(path)
 
@@ -485,9 +536,7 @@ def run(settings: PaperSettings, out: str | Path, *, data_dir: str | Path | None
     if unknown:
         raise SettingsError(f"paper: unknown stage(s) {', '.join(unknown)}; known: {', '.join(STAGES)}")
     ctx = make_context(settings, out, data_dir=data_dir, use_cache=use_cache, progress=progress)
-    ctx.loader = loader
-    if use_cache:
-        enable_compilation_cache(ctx.out / "cache" / "jax")
+    ctx.loader = loader  # the JAX compilation cache is the CLI's to enable (bayes_cliff.cli.main.configure_process)
     t0 = time.perf_counter()
     records: list[StageRecord] = []
     results: dict[str, StageResult] = {}

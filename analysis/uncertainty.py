@@ -4,8 +4,8 @@ For each N in ``uncertainty_sizes`` (default 100 = scarce and 1000 = plenty) and
 
 1. *Posterior map.* SVI over every cell at once (NumPyro, initialised from the EM map,
    :func:`bayes_cliff.maps.svi.fit_svi`), ``svi_draws`` posterior draws. ArviZ summary (``az.summary`` on
-   :func:`bayes_cliff.maps.svi.posterior_datatree`, headings centred so that the summary is the circular one) of the
-   busiest cells, plus circular mean / circular std of every cell's headings.
+   :func:`bayes_cliff.maps.posterior.posterior_datatree`, headings centred so that the summary is the circular one)
+   of the busiest cells, plus circular mean / circular std of every cell's headings.
 2. *NUTS* on a handful of cells (chains started at the EM map): R-hat, bulk and tail ESS, and the posterior
    sd NUTS gives next to SVI's (mean-field SVI tends to be over-confident).
 3. *Posterior predictive check of velocities.* Held-out velocities (the test tracks) in the cells of the map:
@@ -13,9 +13,12 @@ For each N in ``uncertainty_sizes`` (default 100 = scarce and 1000 = plenty) and
    predictive distribution, for the point map (EM) and the posterior predictive (mixture over draws).
 4. *Calibration of predictions.* Rollouts on the test tracks with the EM map, the SVI posterior-mean map, and
    posterior-predictive rollouts (each sample with its own map draw): the probabilistic scores of
-   ``bayes_cliff.evaluate`` (KDE NLL, energy score) and the coverage of the true position by the sample cloud
+   ``bayes_cliff.evaluation`` (KDE NLL, energy score) and the coverage of the true position by the sample cloud
    (share of true positions inside the x% HDR of a leave-one-out KDE of the samples, and inside the radius
    around the sample mean that holds x% of the samples), x = 10..90%.
+
+The numerics (levels, coverage, calibration error, predictive density of velocities) are
+:mod:`bayes_cliff.evaluation.calibration`; this stage runs them and reports.
 
     python -m analysis.uncertainty [--quick] [--out paper/build]
 """
@@ -25,7 +28,6 @@ from __future__ import annotations
 import dataclasses
 import sys
 import textwrap
-import warnings
 
 import numpy as np
 import pandas as pd
@@ -33,9 +35,10 @@ import pandas as pd
 from analysis import common
 from analysis.runner import Context, StageResult
 from bayes_cliff.angles import wrap_positive
+from bayes_cliff.evaluation import calibration
 
 TITLE = "Uncertainty: the Bayesian map, its diagnostics, and calibrated predictions"
-LEVELS = np.round(np.arange(0.1, 0.91, 0.1), 2)
+LEVELS = calibration.LEVELS
 METHOD_LABELS = {"em": "EM point map", "svi_mean": "SVI posterior mean", "svi_pp": "SVI posterior predictive"}
 METHOD_COLORS = {"em": "#1f6fb4", "svi_mean": "#9ecae1", "svi_pp": "#6a3d9a"}
 
@@ -47,13 +50,10 @@ METHOD_COLORS = {"em": "#1f6fb4", "svi_mean": "#9ecae1", "svi_pp": "#6a3d9a"}
 def cells_for(ctx: Context, n: int, repetition: int, cmap):
     """The gathered cells of the draw (``bayes_cliff.maps.fit.cells_of``), in the order of the map's locations (EM
     drops a cell now and then; SVI and NUTS need one cell per location)."""
-    from bayes_cliff.maps.fit import GridSettings, cells_of
+    from bayes_cliff.maps.fit import cells_of
 
     s = ctx.settings
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        cells = cells_of(common.training_set(ctx, n, repetition), GridSettings(resolution=s.resolution,
-                                                                                radius=s.radius))
+    cells = cells_of(common.training_set(ctx, n, repetition), s.grid_settings())
     step = max(s.resolution / 2, 1e-6)
     index = {tuple(k): i for i, k in enumerate(np.round(np.asarray(cells.centres) / step).astype(np.int64))}
     take = [index.get(tuple(k), -1) for k in np.round(np.asarray(cmap.centres, np.float64) / step).astype(np.int64)]
@@ -67,7 +67,6 @@ def cells_for(ctx: Context, n: int, repetition: int, cmap):
 def posterior_map(ctx: Context, n: int, repetition: int):
     """SVI posterior map (draw axis) of the nested draw (n, r), initialised from its EM map; cached."""
     from bayes_cliff.maps import svi
-    from bayes_cliff.maps.priors import Priors
 
     s = ctx.settings
     settings = common.map_settings(ctx, n, repetition, engine="svi", steps=s.svi_steps, draws=s.svi_draws)
@@ -75,10 +74,8 @@ def posterior_map(ctx: Context, n: int, repetition: int):
     def compute():
         init = common.fit_map(ctx, n, repetition)
         cells = cells_for(ctx, n, repetition, init)
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            return svi.fit_svi(cells, init, Priors(), common.key(s.seed, "svi", repetition, n), steps=s.svi_steps,
-                               num_draws=s.svi_draws, progress=ctx.progress)
+        return svi.fit_svi(cells, init, s.priors(), common.key(s.seed, "svi", repetition, n), steps=s.svi_steps,
+                           num_draws=s.svi_draws, progress=ctx.progress)
 
     return ctx.cache.get(f"map-svi-N{n}-r{repetition}", settings, compute, kind="map")
 
@@ -107,13 +104,11 @@ def arviz_summary(post, cells: np.ndarray) -> pd.DataFrame:
     """``az.summary`` of the posterior map on the given cells (headings centred, i.e. circular)."""
     import arviz as az
 
-    from bayes_cliff.maps.svi import posterior_datatree
+    from bayes_cliff.maps.posterior import posterior_datatree
 
     dt = posterior_datatree(post)
     sub = dt["posterior"].to_dataset().isel(cell=np.asarray(cells))
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        table = az.summary(sub, var_names=["weight", "theta", "rho"])
+    table = az.summary(sub, var_names=["weight", "theta", "rho"])
     table = pd.DataFrame(table)
     return table.reset_index().rename(columns={"index": "parameter"})
 
@@ -142,8 +137,7 @@ def pick_nuts_cells(cmap, k: int) -> np.ndarray:
 
 def nuts_diagnostics(ctx: Context, n: int, repetition: int, post) -> tuple[pd.DataFrame, pd.DataFrame]:
     """R-hat / ESS of NUTS on a handful of cells, and NUTS vs SVI posterior sd of the component means; cached."""
-    from bayes_cliff.maps import svi
-    from bayes_cliff.maps.priors import Priors
+    from bayes_cliff.maps import nuts
 
     s = ctx.settings
     settings = {**common.map_settings(ctx, n, repetition), "what": "nuts", "cells": s.nuts_cells,
@@ -155,12 +149,10 @@ def nuts_diagnostics(ctx: Context, n: int, repetition: int, post) -> tuple[pd.Da
         init = common.fit_map(ctx, n, repetition)
         cells = cells_for(ctx, n, repetition, init)
         idx = pick_nuts_cells(init, s.nuts_cells)
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            dt = svi.fit_nuts(cells, idx, Priors(), common.key(s.seed, "nuts", repetition, n),
-                              num_warmup=s.nuts_warmup, num_samples=s.nuts_samples, num_chains=s.nuts_chains,
-                              init=init)
-            table = pd.DataFrame(az.summary(dt, var_names=["weights", "mu_theta", "mu_rho"]))
+        dt = nuts.fit_nuts(cells, idx, s.priors(), common.key(s.seed, "nuts", repetition, n),
+                           num_warmup=s.nuts_warmup, num_samples=s.nuts_samples, num_chains=s.nuts_chains,
+                           init=init)
+        table = pd.DataFrame(az.summary(dt, var_names=["weights", "mu_theta", "mu_rho"]))
         table = table.reset_index().rename(columns={"index": "parameter"})
         post_ds = dt["posterior"].to_dataset()
         rows = []
@@ -190,70 +182,6 @@ def nuts_diagnostics(ctx: Context, n: int, repetition: int, post) -> tuple[pd.Da
 # posterior predictive check of velocities
 
 
-def _assign(cmap, x, y, radius: float) -> np.ndarray:
-    from scipy.spatial import cKDTree
-
-    tree = cKDTree(np.asarray(cmap.centres, np.float64))
-    d, i = tree.query(np.c_[x, y])
-    return np.where(d <= radius, i, -1)
-
-
-def _draw_params(cmap):
-    """(D, L, K, ...) arrays of the mixture parameters; a point map is one draw."""
-    if cmap.n_draws is None:
-        return (cmap.weights[None], cmap.means[None], cmap.covs[None], cmap.mask[None])
-    return cmap.weights, cmap.means, cmap.covs, cmap.mask
-
-
-def predictive_logpdf(cmap, cell: np.ndarray, values: np.ndarray, chunk: int = 8192) -> np.ndarray:
-    """log of the predictive density (mixture over draws) of ``values`` (M, 2) at cells ``cell`` (M,)."""
-    import jax
-    import jax.numpy as jnp
-
-    from bayes_cliff.maps.distributions import swgmm
-
-    w, m, c, k = _draw_params(cmap)
-    n_draws = w.shape[0]
-
-    @jax.jit
-    def one(cell_idx, v):
-        def per_draw(args):
-            wd, md, cd, kd = args
-            return swgmm(wd[cell_idx], md[cell_idx], cd[cell_idx], kd[cell_idx]).log_prob(v)
-
-        lp = jax.lax.map(per_draw, (w, m, c, k))
-        return jax.scipy.special.logsumexp(lp, axis=0) - jnp.log(n_draws)
-
-    out = np.empty(len(cell))
-    for start in range(0, len(cell), chunk):
-        sl = slice(start, min(start + chunk, len(cell)))
-        ci = np.asarray(cell[sl])
-        vi = np.asarray(values[sl], np.float32)
-        pad = chunk - len(ci)
-        if pad:
-            ci, vi = np.r_[ci, np.repeat(ci[-1:], pad)], np.r_[vi, np.repeat(vi[-1:], pad, 0)]
-        out[sl] = np.asarray(one(jnp.asarray(ci), jnp.asarray(vi)))[: sl.stop - sl.start]
-    return out
-
-
-def predictive_samples(cmap, cells: np.ndarray, n: int, key) -> np.ndarray:
-    """(n, C, 2) draws from the predictive distribution of each cell (sample j from map draw j mod D)."""
-    import jax
-
-    w, m, c, k = _draw_params(cmap)
-    n_draws = w.shape[0]
-    from bayes_cliff.maps.distributions import swgmm
-
-    per = -(-n // n_draws)
-    keys = jax.random.split(key, n_draws)
-    out = []
-    for d in range(n_draws):
-        mix = swgmm(w[d][cells], m[d][cells], c[d][cells], k[d][cells])
-        out.append(np.asarray(mix.sample(keys[d], (per,))))
-    stacked = np.stack(out, 1).reshape(per * n_draws, len(cells), 2)  # order: sample j uses draw j mod D
-    return stacked[:n]
-
-
 def velocity_ppc(ctx: Context, cmap, label: str, key, n_ref: int = 256) -> tuple[dict, pd.DataFrame]:
     """Held-out velocities (test tracks) under the map's predictive: log density, HDR coverage at LEVELS."""
     s = ctx.settings
@@ -261,25 +189,16 @@ def velocity_ppc(ctx: Context, cmap, label: str, key, n_ref: int = 256) -> tuple
     moving = o["speed"] >= 0.05
     x, y = o["x"][moving], o["y"][moving]
     values = np.c_[wrap_positive(o["heading"][moving]), o["speed"][moving]]
-    cell = _assign(cmap, x, y, s.radius)
+    cell = calibration.nearest_cell(cmap, x, y, s.radius)
     inside = cell >= 0
     cell, values = cell[inside], values[inside]
-    logp = predictive_logpdf(cmap, cell, values)
-    used = np.unique(cell)
-    ref = predictive_samples(cmap, used, n_ref, key)  # (n_ref, U, 2)
-    ref_cell = np.repeat(used[None, :], n_ref, 0)
-    ref_logp = predictive_logpdf(cmap, ref_cell.ravel(), ref.reshape(-1, 2)).reshape(n_ref, len(used))
-    pos = np.searchsorted(used, cell)
-    srt = np.sort(ref_logp, axis=0)  # per cell ascending
-    # HDR level of each observation: share of reference draws with a higher density
-    above = n_ref - np.array([np.searchsorted(srt[:, j], lp, side="right") for j, lp in zip(pos, logp, strict=True)])
-    u = above / n_ref
-    cov = {f"cover_{int(a * 100)}": float(np.mean(u <= a)) for a in LEVELS}
+    logp, u = calibration.velocity_levels(cmap, cell, values, key, n_ref)
+    cov = calibration.coverage(u, LEVELS)
+    covers = {f"cover_{int(a * 100)}": float(c) for a, c in zip(LEVELS, cov, strict=True)}
     row = {"method": label, "heldout_loglik": float(np.mean(logp)), "n_obs": int(len(logp)),
-           "covered_share": float(inside.mean()), **cov,
-           "calibration_error": float(np.mean([abs(cov[f"cover_{int(a * 100)}"] - a) for a in LEVELS]))}
-    curve = pd.DataFrame({"level": LEVELS, "coverage": [cov[f"cover_{int(a * 100)}"] for a in LEVELS],
-                          "method": label})
+           "covered_share": float(inside.mean()), **covers, "calibration_error": calibration.calibration_error(cov,
+                                                                                                             LEVELS)}
+    curve = pd.DataFrame({"level": LEVELS, "coverage": cov, "method": label})
     return row, curve
 
 
@@ -287,71 +206,15 @@ def velocity_ppc(ctx: Context, cmap, label: str, key, n_ref: int = 256) -> tuple
 # calibration of predicted positions
 
 
-def truth_at(pred, test):
-    """True positions at the predicted times (P, T, 2) and which (person, step) pairs the track reaches."""
-    ds = pred.ds
-    t = ds["t"].values
-    p, n_t = t.shape
-    truth = np.empty((p, n_t, 2))
-    reach = np.empty((p, n_t), bool)
-    n_steps = np.asarray(ds.attrs.get("n_steps", [n_t] * p))
-    for i, pid in enumerate(ds["person"].values):
-        f = test.person(int(pid))
-        tt = f["t"].to_numpy()
-        truth[i, :, 0] = np.interp(t[i], tt, f["x"].to_numpy())
-        truth[i, :, 1] = np.interp(t[i], tt, f["y"].to_numpy())
-        reach[i] = (t[i] <= tt[-1]) & (np.arange(n_t) < n_steps[i])
-    return truth, reach
-
-
-def coverage_levels(pred, test, min_samples: int = 5, floor: float = 0.1) -> pd.DataFrame:
-    """Per (person, step): the HDR level and the radius level of the true position among the alive samples.
-
-    ``hdr_u`` = share of samples whose leave-one-out KDE density (diagonal Scott bandwidth, floored at ``floor``
-    m) exceeds the KDE density at the truth; ``radius_u`` = share of samples closer to the sample mean than the
-    truth. A calibrated forecast gives uniform levels: coverage(x) = P(u <= x) = x.
-    """
-    ds = pred.ds
-    xs = np.stack([ds["x"].values, ds["y"].values], -1).astype(np.float64)  # (P, S, T, 2)
-    alive = ds["alive"].values
-    truth, reach = truth_at(pred, test)
-    rows = []
-    for k in range(1, xs.shape[2]):
-        a = alive[:, :, k] & reach[:, k][:, None]
-        n = a.sum(1)
-        ok = n >= min_samples
-        if not ok.any():
-            continue
-        pts, q, tr, nk = xs[ok, :, k], a[ok], truth[ok, k], n[ok].astype(float)
-        w = q / nk[:, None]
-        mean = (w[..., None] * pts).sum(1)
-        var = (w[..., None] * (pts - mean[:, None]) ** 2).sum(1) * (nk / (nk - 1))[:, None]
-        h = np.maximum(np.sqrt(var) * nk[:, None] ** (-1 / 6), floor)
-        z = (pts[:, :, None, :] - pts[:, None, :, :]) / h[:, None, None, :]
-        kern = np.exp(-0.5 * (z**2).sum(-1)) * (q[:, :, None] & q[:, None, :])
-        np.einsum("pii->pi", kern)[:] = 0.0  # leave one out
-        dens_s = kern.sum(2) / (nk[:, None] - 1)
-        zt = (tr[:, None, :] - pts) / h[:, None, :]
-        dens_t = (np.exp(-0.5 * (zt**2).sum(-1)) * q).sum(1) / nk
-        hdr_u = ((dens_s > dens_t[:, None]) & q).sum(1) / nk
-        r_s = np.hypot(*(pts - mean[:, None]).transpose(2, 0, 1))
-        r_t = np.hypot(*(tr - mean).T)
-        radius_u = ((r_s < r_t[:, None]) & q).sum(1) / nk
-        rows.append(pd.DataFrame({"person": ds["person"].values[ok], "step": k, "horizon_s": k * float(
-            ds.attrs.get("dt", 1.0)), "n_samples": n[ok], "hdr_u": hdr_u, "radius_u": radius_u}))
-    return pd.concat(rows, ignore_index=True) if rows else pd.DataFrame(
-        columns=["person", "step", "horizon_s", "n_samples", "hdr_u", "radius_u"])
-
-
 def calibration_rows(levels: pd.DataFrame, label: str) -> tuple[dict, pd.DataFrame]:
     out = {"method": label, "pairs": int(len(levels))}
     curves = []
     for kind in ("hdr", "radius"):
         u = levels[f"{kind}_u"].to_numpy()
-        cov = np.array([np.mean(u <= a) if u.size else np.nan for a in LEVELS])
+        cov = calibration.coverage(u, LEVELS)
         out[f"{kind}_cover_50"] = float(cov[LEVELS == 0.5][0])
         out[f"{kind}_cover_90"] = float(cov[LEVELS == 0.9][0])
-        out[f"{kind}_calibration_error"] = float(np.nanmean(np.abs(cov - LEVELS)))
+        out[f"{kind}_calibration_error"] = calibration.calibration_error(cov, LEVELS)
         curves.append(pd.DataFrame({"level": LEVELS, "coverage": cov, "kind": kind, "method": label}))
     return out, pd.concat(curves, ignore_index=True)
 
@@ -373,7 +236,7 @@ def prediction_calibration(ctx: Context, n: int, repetition: int, em, post) -> t
             score = {"nll_mean": float(h["nll"].mean()), "energy_mean": float(h["energy"].mean()),
                      "ade_at_h": float(common.at_horizon(table, s.horizon)["ade_mean"].mean()),
                      "nll_at_h": float(common.at_horizon(table, s.horizon)["nll"].mean())}
-            row, curve = calibration_rows(coverage_levels(pred, ctx.data.test), label)
+            row, curve = calibration_rows(calibration.coverage_levels(pred, ctx.data.test), label)
             rows.append({**row, **score})
             curves.append(curve)
         return {"rows": rows, "curves": pd.concat(curves).to_dict(orient="list")}

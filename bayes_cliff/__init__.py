@@ -20,21 +20,21 @@ __version__ = "0.1.0"
 #: public name -> (module, attribute or None for the module itself)
 _EXPORTS = {
     "read": ("data.readers", "read"),
-    "read_background": ("data.readers", "read_background"),
+    "read_background": ("data.background", "read_background"),
     "Trajectories": ("data.trajectories", "Trajectories"),
     "CliffMap": ("maps.cliffmap", "CliffMap"),
-    "read_map": ("maps.cliffmap", "read"),
-    "write_map": ("maps.cliffmap", "write"),
+    "read_map": ("maps.io", "read"),
+    "write_map": ("maps.io", "write"),
     "fit": ("maps.fit", "fit"),
-    "predict": ("predict.methods", "predict"),
-    "evaluate": ("evaluate.metrics", "evaluate"),
-    "Predictions": ("predict.predictions", "Predictions"),
+    "predict": ("prediction.methods", "predict"),
+    "evaluate": ("evaluation.metrics", "evaluate"),
+    "Predictions": ("prediction.predictions", "Predictions"),
     "kl_divergence": ("maps.kl", "kl_divergence"),
     "Priors": ("maps.priors", "Priors"),
     "SemiWrappedNormal": ("maps.distributions", "SemiWrappedNormal"),
     "plot": ("plot", None),
     "synthetic": ("data.synthetic", None),
-    "lstm": ("predict.lstm", None),
+    "lstm": ("prediction.lstm", None),
 }
 
 __all__ = sorted(_EXPORTS) + ["__version__"]

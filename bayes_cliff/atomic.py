@@ -5,6 +5,7 @@ from __future__ import annotations
 import contextlib
 import errno
 import os
+import stat
 import tempfile
 from pathlib import Path
 
@@ -17,6 +18,32 @@ _USER_ERRNOS = {errno.ENOSPC, errno.EDQUOT, errno.EROFS, errno.EACCES, errno.EPE
 
 def _cannot_write(path: Path, err: OSError) -> InputError:
     return InputError(str(path), f"cannot write: {err.strerror or err}")
+
+
+def current_umask(folder: str | os.PathLike | None = None) -> int:
+    """The process's file-mode creation mask, read without changing it.
+
+    Linux: the ``Umask:`` line of ``/proc/self/status``. Elsewhere (or without that line): the mode a probe file
+    created with 0o777 in ``folder`` (default: the temporary folder) gets. ``os.umask`` is never called (setting
+    the mask to read it would change process state and race with other threads creating files).
+    """
+    try:
+        with open("/proc/self/status", encoding="ascii") as status:
+            for line in status:
+                if line.startswith("Umask:"):
+                    return int(line.split()[1], 8)
+    except (OSError, ValueError, IndexError):
+        pass
+    fd, probe = tempfile.mkstemp(prefix=".umask.", dir=folder)
+    os.close(fd)
+    try:
+        os.unlink(probe)
+        fd = os.open(probe, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o777)
+        os.close(fd)
+        return 0o777 & ~stat.S_IMODE(os.stat(probe).st_mode)
+    finally:
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(probe)
 
 
 def check_target(path: str | os.PathLike) -> None:
@@ -47,9 +74,8 @@ def atomic_path(path: str | os.PathLike):
         raise _cannot_write(path, err) from None
     os.close(fd)
     tmp = Path(tmp)
-    umask = os.umask(0)
-    os.umask(umask)
     try:
+        umask = current_umask(path.parent)
         yield tmp
         if tmp.exists():
             os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes owner-only files; give the usual mode

@@ -1,5 +1,5 @@
 """EM speed and memory: the vectorised :func:`bayes_cliff.maps.em.fit_em` against the per-cell NumPy reference loop
-:func:`bayes_cliff.maps.em.fit_em_loop` (same math, same initialisation), on the full ATC training map.
+:func:`bayes_cliff.loops.em.fit_em_loop` (same math, same initialisation), on the full ATC training map.
 
     python benchmarks/bench_em.py                 # ATC train files, 1 m grid, the whole loop (a few minutes)
     python benchmarks/bench_em.py --loop-cells 200  # the loop on 200 random cells only, EM on the same cells too
@@ -52,7 +52,8 @@ def main(argv: list[str] | None = None) -> int:
 
     from bayes_cliff.data.readers import read
     from bayes_cliff.errors import BayesCliffError
-    from bayes_cliff.maps.em import fit_em, fit_em_loop
+    from bayes_cliff.loops.em import fit_em_loop
+    from bayes_cliff.maps.em import fit_em
     from bayes_cliff.maps.fit import GridSettings, cells_of
     from bayes_cliff.maps.priors import Priors
 

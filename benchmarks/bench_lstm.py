@@ -30,7 +30,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from bayes_cliff.data.paths import shared_data_dir
-from bayes_cliff.predict import lstm
+from bayes_cliff.loops.lstm import make_train_step_loop
+from bayes_cliff.prediction import lstm
 
 HORIZONS = (10, 20, 30, 40, 50, 60)
 
@@ -74,7 +75,7 @@ def time_loop_vs_jit(settings, inputs, targets, norm, key, loop_steps):
     opt = lstm.make_optimizer(settings)
     state = opt.init(eqx.filter(model, eqx.is_array))
     fast = lstm.make_train_step(opt, settings.batch_size)
-    slow = lstm.make_train_step(opt, settings.batch_size, jit=False, loop=True)
+    slow = make_train_step_loop(opt, settings.batch_size)
     ti, to, n = jnp.asarray(inputs), jnp.asarray(targets), jnp.int32(inputs.shape[0])
     m, s, loss = fast(model, state, norm, ti, to, n, key)
     loss.block_until_ready()
@@ -112,7 +113,7 @@ def main(argv=None) -> int:
     if not data.is_dir():
         print(f"real data not found at {data}", file=sys.stderr)
         return 1
-    settings = config.section(config.load(args.model), "lstm", lstm.LSTMSettings(), str(args.model))
+    settings = config.table(config.load(args.model), "lstm", source=str(args.model))
     for name in ("max_steps", "window_stride"):
         if getattr(args, name) is not None:
             settings = dataclasses.replace(settings, **{name: getattr(args, name)})

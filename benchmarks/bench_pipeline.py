@@ -14,7 +14,6 @@ from __future__ import annotations
 import argparse
 import resource
 import time
-import warnings
 
 
 def _timed(label, fn, rows):
@@ -30,8 +29,7 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--synthetic", type=int, default=0, help="use the synthetic scene with this many people")
     ap.add_argument("--seed", type=int, default=0)
-    args = ap.parse_args(argv)
-    warnings.simplefilter("ignore")
+    args = ap.parse_args(argv)  # DataWarnings (repairs of the input) are shown, once each
 
     import jax
     import numpy as np
@@ -61,7 +59,7 @@ def main(argv=None):
     cmap = _timed("fit EM (grid + EM)", lambda: bc.fit(train, resolution=1.0, engine="em", key=key, progress=False),
                   rows)
     print(f"map: {cmap.n_locations} locations, {cmap.n_active_components()} components")
-    from bayes_cliff.maps.fit import score
+    from bayes_cliff.maps.score import score
 
     s = _timed("score held-out obs", lambda: score(cmap, test), rows)
     print(f"score: loglik_mean {s['loglik_mean']:.3f} nats over {s['n_obs']} observations")

@@ -6,7 +6,7 @@ Prints the input sizes, then:
 - compile time (trace + lower + XLA compile, wall and CPU) of the batched rollout (CLiFF and CVM);
 - run time after compilation and particle-steps per second (particles = people × samples) for the ATC test set
   (212 tracks >= 60 s, 20 samples, 61 steps) and for a larger batch (the same people tiled to 4,096);
-- the same rollout as a plain Python loop (:func:`bayes_cliff.predict.rollout.rollout_loop`, one particle and one
+- the same rollout as a plain Python loop (:func:`bayes_cliff.loops.rollout.rollout_loop`, one particle and one
   step at a time) on a few people, and the ratio of the two per particle-step;
 - the wall time of the whole ``bayes-cliff predict`` process on the ~900 ``_test`` tracks of at least 15 s
   (``--preset atc-paper --min-duration 15``: reading, selection, compilation, rollouts, Parquet).
@@ -52,9 +52,11 @@ def main(argv=None) -> int:
     from bayes_cliff.data.paths import shared_data_dir
     from bayes_cliff.data.readers import read
     from bayes_cliff.errors import DataWarning
-    from bayes_cliff.maps.cliffmap import read_csv
-    from bayes_cliff.predict.methods import MODES, resolve_settings, select_people, start_states
-    from bayes_cliff.predict.rollout import prepare_map, rollout, rollout_loop
+    from bayes_cliff.loops.rollout import rollout_loop
+    from bayes_cliff.maps.io import read_csv
+    from bayes_cliff.prediction.rollout import prepare_map, rollout
+    from bayes_cliff.prediction.selection import select_people, start_states
+    from bayes_cliff.prediction.settings import MODES, resolve_settings
 
     data = shared_data_dir() / "atc"
     map_file, test_glob = data / "atc-20121024-cliff.csv", str(data / "atc-1024-*_test.csv")

@@ -49,8 +49,10 @@ def main(argv=None) -> int:
     from bayes_cliff.data.readers import read
     from bayes_cliff.maps.em import fit_em
     from bayes_cliff.maps.fit import GridSettings, cells_of
+    from bayes_cliff.maps.nuts import fit_nuts
+    from bayes_cliff.maps.posterior import centre_angles
     from bayes_cliff.maps.priors import Priors
-    from bayes_cliff.maps.svi import centre_angles, fit_nuts, fit_svi, make_buckets
+    from bayes_cliff.maps.svi import fit_svi, make_buckets
 
     data = shared_data_dir() / "atc"
     pattern = str(data / "atc-1024-*_train.csv")
@@ -101,7 +103,7 @@ def main(argv=None) -> int:
           f"log sd vs log n_k slopes: {slope_t:.2f} (heading), {slope_r:.2f} (speed) (1/sqrt(n): -0.5)")
 
     if args.save:
-        from bayes_cliff.maps.cliffmap import write
+        from bayes_cliff.maps.io import write
 
         write(post, args.save)
     if args.no_nuts:

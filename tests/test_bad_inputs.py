@@ -24,8 +24,8 @@ import pytest
 
 from bayes_cliff.cli import main as cli
 from bayes_cliff.errors import DataWarning
-from bayes_cliff.maps.cliffmap import read as read_map
-from bayes_cliff.predict.predictions import Predictions
+from bayes_cliff.maps.io import read as read_map
+from bayes_cliff.prediction.predictions import Predictions
 from tests.conftest import FIXTURES
 
 HERE = Path(__file__).parent
@@ -110,10 +110,7 @@ FATAL_TRACKS = [
     ("text_cell.csv", "atc-1hz", 5, "3 (x)", "x is not a number: '1l.0'"),
     ("nan_cell.csv", "thor", 3, "4 (y)", "y is missing (empty cell or NaN)"),
     ("inf_cell.csv", "thor", 2, "3 (x)", "x is inf"),
-    ("negative_speed.csv", "atc-1hz", 3, "5 (speed)", "speed -1.2 m/s is negative"),
-    ("absurd_speed.csv", "atc-1hz", 3, "5 (speed)", "speed 340 m/s is above 50 m/s"),
     ("heading_degrees.csv", "atc-1hz", 1, "6 (motion_angle)", "is this column in degrees?"),
-    ("backwards.csv", "thor", 5, "1 (time)", "time goes backwards for person 12001: 0.3 s after 0.42 s on line 3"),
     ("float_id.csv", "atc-1hz", 1, "2 (id)", "id must be a whole number, got 9000001.5"),
     ("atc_in_mm.csv", "atc-1hz", 3, "3 (x)", "is this file in millimetres? try --format atc"),
     ("huge_position.csv", "csv", 4, "x", "is this file in millimetres?"),
@@ -174,7 +171,7 @@ def test_glob_and_folder(tmp_path, capsys):
 
 def test_unknown_format(capsys):
     rc, _, err = run(capsys, "info", "--data", BAD / "gap.csv", "--format", "thor2")
-    assert rc == 2 and "unknown format 'thor2'" in err and "Traceback" not in err
+    assert rc == 2 and "--format: invalid choice: 'thor2'" in err and "Traceback" not in err
 
 
 # ------------------------------------------------------------------------------------------------ repairable tracks
@@ -588,7 +585,7 @@ def _writes_outside_atomic(path: Path) -> list[str]:
 
 def test_every_file_the_package_writes_goes_through_atomic_path(tmp_path):
     """Static check of bayes_cliff/ and analysis/ (the paper pipeline): the commands' own outputs are also checked
-    while they run (tests/test_determinism.py watches os.replace). Predictions.to_parquet, cliffmap.write and
+    while they run (tests/test_determinism.py watches os.replace). Predictions.to_parquet, maps.io.write and
     lstm.save are atomic themselves; a bare DataFrame.to_parquet is not scanned (it shares the method name)."""
     root = HERE.parent
     files = sorted((root / "bayes_cliff").rglob("*.py")) + sorted((root / "analysis").glob("*.py"))

@@ -10,7 +10,7 @@ import pytest
 from bayes_cliff import config
 from bayes_cliff.atomic import atomic_path
 from bayes_cliff.errors import InputError
-from bayes_cliff.predict.predictions import Predictions
+from bayes_cliff.prediction.predictions import Predictions
 
 
 def _pred():

@@ -25,13 +25,13 @@ import numpy as np
 import pytest
 
 from bayes_cliff.cli import main as cli
-from bayes_cliff.predict import lstm
-from bayes_cliff.predict.predictions import Predictions
+from bayes_cliff.prediction import lstm
+from bayes_cliff.prediction.predictions import Predictions
 from tests.conftest import need
 
 REPO = Path(__file__).resolve().parents[1]
 
-#: the LSTM settings of tests/test_lstm.py (its compiled train step is reused), with a 3-step budget
+#: the LSTM settings of tests/prediction/lstm/ (its compiled train step is reused), with a 3-step budget
 LSTM_TOML = "\n".join(f"{k} = {json.dumps(v)}" for k, v in dataclasses.asdict(lstm.LSTMSettings(
     observe=3, dt=1.0, horizon=8.0, hidden_size=16, learning_rate=0.01, batch_size=32, max_steps=3, eval_every=50,
     patience=100)).items())

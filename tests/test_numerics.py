@@ -15,12 +15,13 @@ import numpy as np
 import pytest
 from scipy.special import logsumexp
 
+from bayes_cliff.loops.em import fit_em_loop
 from bayes_cliff.maps.cells import gather_cells
 from bayes_cliff.maps.cliffmap import CliffMap
 from bayes_cliff.maps.distributions import SemiWrappedNormal, swgmm
-from bayes_cliff.maps.em import fit_em, fit_em_loop
+from bayes_cliff.maps.em import fit_em
 from bayes_cliff.maps.priors import Priors
-from bayes_cliff.predict.rollout import rollout
+from bayes_cliff.prediction.rollout import rollout
 
 TWO_PI = 2.0 * np.pi
 

@@ -21,12 +21,13 @@ from scipy.stats import norm
 from bayes_cliff.data.trajectories import Trajectories
 from bayes_cliff.errors import DataWarning
 from bayes_cliff.maps.cells import gather_cells
-from bayes_cliff.maps.cliffmap import TABLE_COLUMNS, CliffMap, read_csv, write_csv
+from bayes_cliff.maps.cliffmap import TABLE_COLUMNS, CliffMap
 from bayes_cliff.maps.distributions import SemiWrappedNormal
 from bayes_cliff.maps.em import EMParams, PriorArrays, fit_em, log_prior, m_step, sufficient_stats
+from bayes_cliff.maps.io import read_csv, write_csv
 from bayes_cliff.maps.kl import kl_divergence
 from bayes_cliff.maps.priors import Priors
-from bayes_cliff.predict.rollout import prepare_map, rollout
+from bayes_cliff.prediction.rollout import prepare_map, rollout
 
 TWO_PI = 2.0 * np.pi
 #: derandomized: the suite draws the same examples on every run (CI stays reproducible); the bugs hypothesis found
@@ -438,6 +439,6 @@ def test_headings_stay_below_two_pi_in_float32():
     post = CliffMap(centres=jnp.zeros((1, 2)), weights=jnp.ones((2, 1, 1)),
                     means=jnp.asarray([[[[TWO_PI - 1e-7, 1.0]]], [[[-1e-7, 1.0]]]], jnp.float32),
                     covs=jnp.tile(jnp.eye(2), (2, 1, 1, 1, 1)), mask=jnp.ones((2, 1, 1), bool),
-                    observation_ratio=jnp.ones(1), motion_ratio=jnp.ones(1), counts=jnp.zeros(1, jnp.int32))
+                    observation_ratio=jnp.ones(1), motion_ratio=jnp.ones(1), counts=jnp.zeros(1, jnp.int32), n_draws=2)
     theta = np.asarray(post.posterior_mean().means[..., 0])
     assert ((theta >= 0) & (theta < TWO_PI)).all(), theta

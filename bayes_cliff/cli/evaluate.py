@@ -5,20 +5,21 @@ from __future__ import annotations
 import json
 import math
 
+from bayes_cliff.cli import common
 from bayes_cliff.errors import SettingsError
+from bayes_cliff.prediction.settings import MODES  # no JAX
 
 HELP = "ADE/FDE (mean and best-of-k), NLL, energy score and alive share per horizon; writes METRICS.csv"
 
 
 def add_arguments(parser) -> None:
     parser.add_argument("--pred", required=True, metavar="PRED.parquet", help="predictions (bayes-cliff predict)")
-    parser.add_argument("--data", required=True, metavar="PATH", help="the dataset the predictions are of")
-    parser.add_argument("--format", required=True, metavar="FMT", help="atc, atc-1hz, thor, thor-magni, eth-ucy, csv")
-    parser.add_argument("--out", required=True, metavar="METRICS.csv", help="table to write")
+    common.add_dataset(parser, help="the dataset the predictions are of")
+    common.add_out(parser, metavar="METRICS.csv", help="table to write")
     parser.add_argument("--horizons", metavar="S,S,...",
                         help="report horizons [s] (default: the preset's, or every whole second)")
-    parser.add_argument("--mode", choices=("default", "reference"), help="scoring rules (default: the predictions')")
-    parser.add_argument("--json", action="store_true", help="print the rows as one line of JSON")
+    parser.add_argument("--mode", choices=MODES, help="scoring rules (default: the predictions')")
+    common.add_json(parser, help="print the rows as one line of JSON")
 
 
 def _horizons(text: str | None):
@@ -33,8 +34,8 @@ def _horizons(text: str | None):
 def run(args) -> int:
     from bayes_cliff.atomic import atomic_path
     from bayes_cliff.data.readers import read
-    from bayes_cliff.evaluate.metrics import evaluate
-    from bayes_cliff.predict.predictions import Predictions
+    from bayes_cliff.evaluation.metrics import evaluate
+    from bayes_cliff.prediction.predictions import Predictions
 
     horizons = _horizons(args.horizons)
     pred = Predictions.read_parquet(args.pred)

@@ -6,28 +6,27 @@ from pathlib import Path
 
 import jax
 
-from bayes_cliff.data.readers import FORMATS
+from bayes_cliff.cli import common
 from bayes_cliff.errors import InputError, SettingsError
 
 HELP = "fit a CLiFF map (per-cell semi-wrapped Gaussian mixtures) to a dataset; writes MAP.csv or MAP.nc"
 
 
 def add_arguments(parser) -> None:
-    parser.add_argument("--data", required=True, metavar="PATH", help="a file or a quoted glob of files")
-    parser.add_argument("--format", required=True, metavar="FMT", help=f"one of: {', '.join(FORMATS)}")
-    parser.add_argument("--out", required=True, metavar="MAP", help="MAP.csv (reference 11 columns) or MAP.nc")
+    common.add_dataset(parser)
+    common.add_out(parser, metavar="MAP", help="MAP.csv (reference 11 columns) or MAP.nc")
     parser.add_argument("--model", metavar="TOML", help="model configuration ([grid], [priors], [fit] tables)")
     parser.add_argument("--resolution", type=float, metavar="M", help="grid spacing [m] (default 1.0)")
     parser.add_argument("--radius", type=float, metavar="M", help="gathering radius [m] (default: the resolution)")
     parser.add_argument("--engine", choices=("em", "svi"), help="em: MAP point map (default); svi: posterior map")
-    parser.add_argument("--seed", type=int, default=0, metavar="N", help="random seed (default 0)")
+    common.add_seed(parser)
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
 def run(args) -> int:
     from bayes_cliff.data.readers import read
-    from bayes_cliff.maps.cliffmap import write
     from bayes_cliff.maps.fit import GridSettings, fit, settings
+    from bayes_cliff.maps.io import write
 
     out = Path(args.out)
     if out.suffix.lower() not in (".csv", ".nc", ".netcdf"):

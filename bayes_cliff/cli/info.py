@@ -7,7 +7,8 @@ import math
 
 import numpy as np
 
-from bayes_cliff.data.readers import FORMATS, expand, read
+from bayes_cliff.cli import common
+from bayes_cliff.data.readers import expand, read
 
 HELP = "people, rows, sampling rate, duration quantiles, extent and tracks >= 60 s of a dataset"
 
@@ -16,9 +17,8 @@ QUANTILES = {"min": 0.0, "q25": 0.25, "median": 0.5, "q75": 0.75, "q90": 0.9, "m
 
 
 def add_arguments(parser) -> None:
-    parser.add_argument("--data", required=True, metavar="PATH", help="a file or a quoted glob of files")
-    parser.add_argument("--format", required=True, metavar="FMT", help=f"one of: {', '.join(FORMATS)}")
-    parser.add_argument("--json", action="store_true", help="print one line of JSON instead of a table")
+    common.add_dataset(parser)
+    common.add_json(parser)
 
 
 def summary(tr) -> dict:

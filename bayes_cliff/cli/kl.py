@@ -4,18 +4,20 @@ from __future__ import annotations
 
 import json
 
+from bayes_cliff.cli import common
+
 HELP = "KL divergence per cell between two CLiFF maps (Monte Carlo, exact densities)"
 
 
 def add_arguments(p):
     p.add_argument("--map-p", required=True, help="map P (.csv reference format or .nc)")
     p.add_argument("--map-q", required=True, help="map Q (.csv or .nc)")
-    p.add_argument("--out", required=True, help="output NetCDF (.nc) with kl_pq, kl_qp, kl_sym and standard errors")
+    common.add_out(p, metavar="KL.nc", help="output NetCDF (.nc) with kl_pq, kl_qp, kl_sym and standard errors")
     p.add_argument("--plot", help="also draw a heatmap of KL(P‖Q) to this PNG")
     p.add_argument("--background", help="background image for the plot (occupancy .yaml or a dataset image)")
     p.add_argument("--samples", type=int, default=4000, help="Monte Carlo draws per cell (default 4000)")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--json", action="store_true", help="print a one-line JSON summary")
+    common.add_seed(p)
+    common.add_json(p, help="print a one-line JSON summary")
 
 
 def run(args) -> int:
@@ -23,32 +25,28 @@ def run(args) -> int:
 
     from bayes_cliff.atomic import atomic_path
     from bayes_cliff.errors import SettingsError
-    from bayes_cliff.maps import cliffmap, kl
+    from bayes_cliff.maps import io as map_files
+    from bayes_cliff.maps import kl
 
     if args.samples < 2:
         raise SettingsError("--samples must be at least 2")
     if not str(args.out).endswith(".nc"):
         raise SettingsError("--out must end in .nc (NetCDF)")
-    p = cliffmap.read(args.map_p)
-    q = cliffmap.read(args.map_q)
+    p = map_files.read(args.map_p)
+    q = map_files.read(args.map_q)
     ds = kl.kl_divergence(p, q, jax.random.key(args.seed), n_samples=args.samples)
     with atomic_path(args.out) as tmp:
         ds.to_netcdf(tmp, engine="h5netcdf")
     if args.plot:
-        import matplotlib
-
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
+        from bayes_cliff.plot import heatmap, save_figure
 
         background = None
         if args.background:
-            from bayes_cliff.data.readers import read_background
+            from bayes_cliff.data.background import read_background
 
             background = read_background(args.background)
-        ax = kl.heatmap(ds, background=background, resolution=min(p.resolution, q.resolution))
-        with atomic_path(args.plot) as tmp:
-            ax.figure.savefig(tmp, dpi=150, bbox_inches="tight", format="png")
-        plt.close(ax.figure)
+        ax = heatmap(ds, background=background, resolution=min(p.resolution, q.resolution))
+        save_figure(ax.figure, args.plot)
     summary = {
         "kl_pq_mean": float(ds.kl_pq.mean()),
         "kl_qp_mean": float(ds.kl_qp.mean()),

@@ -4,15 +4,18 @@ from __future__ import annotations
 
 import sys
 
+from bayes_cliff.cli import common
+
 HELP = "regenerate every figure and table of the paper (ATC, or the synthetic scene without data) + report.md"
 
 
 def add_arguments(parser) -> None:
     parser.add_argument("--quick", action="store_true",
                         help="small version (2 sizes, 2 draws, 20 s horizon, short LSTM/SVI/NUTS): a few minutes")
-    parser.add_argument("--out", default="paper/build", help="output folder (default: paper/build)")
-    parser.add_argument("--seed", type=int, default=0, help="seed of every random step (default 0)")
-    parser.add_argument("--data", default=None, help="folder holding atc/ (default: ../shared/data)")
+    common.add_out(parser, required=False, default="paper/build", metavar="FOLDER",
+                   help="output folder (default: paper/build)")
+    common.add_seed(parser, help="seed of every random step (default 0)")
+    common.add_data(parser, required=False, metavar="FOLDER", help="folder holding atc/ (default: ../shared/data)")
     parser.add_argument("--stages", default=None,
                         help="comma-separated subset of: data_efficiency, horizons, map_kl, uncertainty, qualitative")
     parser.add_argument("--repetitions", type=int, default=None, help="override the number of draws per size")

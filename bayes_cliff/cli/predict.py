@@ -2,25 +2,18 @@
 
 from __future__ import annotations
 
-import dataclasses
 import sys
-from dataclasses import dataclass
-from pathlib import Path
 
+from bayes_cliff.cli import common
 from bayes_cliff.errors import SettingsError
+from bayes_cliff.prediction.settings import MODES, PRESETS  # no JAX: the parser needs only the names
 
 HELP = "predict every track of a dataset with CLiFF-LHMP (a map), CVM or the LSTM baseline; writes Parquet"
 
-#: the same names as bayes_cliff.predict.methods.MODES / PRESETS (kept here so that building the parser imports no JAX)
-MODES = ("default", "reference")
-PRESETS = ("atc-paper", "thor")
-
-
 def add_arguments(parser) -> None:
     parser.add_argument("--map", metavar="MAP", help="CLiFF map (.csv reference format or .nc); required for cliff")
-    parser.add_argument("--data", required=True, metavar="PATH", help="a file or a quoted glob of files")
-    parser.add_argument("--format", required=True, metavar="FMT", help="atc, atc-1hz, thor, thor-magni, eth-ucy, csv")
-    parser.add_argument("--out", required=True, metavar="PRED.parquet", help="predictions file to write")
+    common.add_dataset(parser)
+    common.add_out(parser, metavar="PRED.parquet", help="predictions file to write")
     parser.add_argument("--method", default="cliff", choices=("cliff", "cvm", "lstm"), help="default: cliff")
     parser.add_argument("--weights", metavar="WEIGHTS", help="trained LSTM (train-lstm --out); for --method lstm")
     parser.add_argument("--mode", choices=MODES,
@@ -35,43 +28,24 @@ def add_arguments(parser) -> None:
     parser.add_argument("--samples", type=int, metavar="S", help="rollouts per person (default 20)")
     parser.add_argument("--observe", type=int, metavar="N", help="observed points per person (default 8)")
     parser.add_argument("--min-duration", type=float, metavar="S", help="only tracks at least this long [s]")
-    parser.add_argument("--seed", type=int, default=0, metavar="N", help="random seed (default 0)")
+    common.add_seed(parser)
     parser.add_argument("--plot", metavar="PNG", help="also draw some predictions over the background")
     parser.add_argument("--background", metavar="IMAGE",
                         help="background for --plot (yaml or known image; default: a known one beside the data)")
 
 
-@dataclass(frozen=True)
-class RolloutTable:
-    """The ``[rollout]`` table of a model TOML: defaults for ``predict`` (``None`` = the preset's or built-in)."""
+def apply_model(args):
+    """The settings of the flags over the ``[rollout]`` table of ``--model`` over the preset
+    (:func:`bayes_cliff.prediction.settings.resolve_settings`); sets ``args.preset`` and ``args.mode`` to those in force
+    and returns the :class:`~bayes_cliff.prediction.settings.PredictSettings`."""
+    from bayes_cliff.prediction.settings import resolve_mode, resolve_preset, resolve_settings
 
-    preset: str | None = None
-    mode: str | None = None
-    dt: float | None = None
-    horizon: float | None = None
-    beta: float | None = None
-    radius: float | None = None
-    samples: int | None = None
-    observe: int | None = None
-    min_duration: float | None = None
-
-
-def apply_model(args) -> None:
-    """Fill the flags the user left out from the ``[rollout]`` table of ``--model``; then default the mode."""
-    if getattr(args, "model", None):
-        from bayes_cliff import config
-
-        table = config.section(config.load(args.model), "rollout", RolloutTable(), args.model)
-        for name in dataclasses.fields(table):
-            value = getattr(table, name.name)
-            if value is not None and getattr(args, name.name, None) is None:
-                setattr(args, name.name, value)
-        if args.preset is not None and args.preset not in PRESETS:
-            raise SettingsError(f"{args.model}: [rollout] preset must be one of {', '.join(PRESETS)}")
-        if args.mode is not None and args.mode not in MODES:
-            raise SettingsError(f"{args.model}: [rollout] mode must be one of {', '.join(MODES)}")
-    if args.mode is None:
-        args.mode = "default"
+    model = getattr(args, "model", None)
+    args.preset = resolve_preset(args.preset, config=model)
+    args.mode = resolve_mode(args.mode, preset=args.preset, config=model)
+    return resolve_settings(args.preset, config=model, dt=args.dt, horizon=args.horizon, beta=args.beta,
+                            radius=args.radius, samples=args.samples, observe=args.observe,
+                            min_duration=args.min_duration)
 
 
 def run(args) -> int:
@@ -79,30 +53,26 @@ def run(args) -> int:
 
     from tqdm import tqdm
 
-    from bayes_cliff.predict.methods import resolve_settings
-
-    apply_model(args)
+    settings = apply_model(args)
 
     if args.method == "cliff" and not args.map:
         raise SettingsError("predict: --method cliff needs --map MAP")
     if args.method == "lstm" and not args.weights:
         raise SettingsError("predict: --method lstm needs --weights FILE (from bayes-cliff train-lstm)")
-    resolve_settings(args.preset, dt=args.dt, horizon=args.horizon, beta=args.beta, radius=args.radius,
-                     samples=args.samples, observe=args.observe, min_duration=args.min_duration)
     if not str(args.out).endswith(".parquet"):
         warnings.warn(f"predict: {args.out} does not end in .parquet (it is written as Parquet anyway)", stacklevel=1)
 
     import jax
 
     from bayes_cliff.data.readers import read
-    from bayes_cliff.maps import cliffmap
-    from bayes_cliff.predict.methods import predict
+    from bayes_cliff.maps import io as map_files
+    from bayes_cliff.prediction.methods import predict
 
     with tqdm(total=4, desc="predict", unit="stage", file=sys.stderr, leave=False) as bar:
         model = None
         if args.method == "cliff":
             bar.set_postfix_str("reading map")
-            model = cliffmap.read(args.map)
+            model = map_files.read(args.map)
         elif args.method == "lstm":
             model = args.weights
         bar.update()
@@ -110,10 +80,8 @@ def run(args) -> int:
         tr = read(args.data, args.format)
         bar.update()
         bar.set_postfix_str(f"{args.method} rollouts")
-        pred = predict(model, tr, method=args.method, mode=args.mode, preset=args.preset, dt=args.dt,
-                       horizon=args.horizon, beta=args.beta, radius=args.radius, samples=args.samples,
-                       observe=args.observe, min_duration=args.min_duration, key=jax.random.key(args.seed),
-                       progress=True)
+        pred = predict(model, tr, method=args.method, mode=args.mode, preset=args.preset, settings=settings,
+                       key=jax.random.key(args.seed), progress=True)
         pred.ds.attrs["seed"] = int(args.seed)
         bar.update()
         bar.set_postfix_str("writing")
@@ -130,16 +98,9 @@ def run(args) -> int:
     if a.get("n_outside_map"):
         print(f"{a['n_outside_map']} people start outside the map: their predictions are empty")
     if args.plot:
-        import matplotlib
-
-        matplotlib.use("Agg")
-
-        from bayes_cliff.atomic import atomic_path
-        from bayes_cliff.plot.predictions import find_background, plot_predictions
+        from bayes_cliff.plot import find_background, plot_predictions, save_figure
 
         background = find_background(args.background, args.data)
-        fig = plot_predictions(tr, **{args.method: pred}, background=background)
-        with atomic_path(args.plot) as tmp:
-            fig.savefig(tmp, dpi=150, format=Path(args.plot).suffix.lstrip(".") or "png")
+        save_figure(plot_predictions(tr, **{args.method: pred}, background=background), args.plot)
         print(f"figure -> {args.plot}")
     return 0

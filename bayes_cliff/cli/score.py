@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import json
 
-from bayes_cliff.data.readers import FORMATS
+from bayes_cliff.cli import common
 from bayes_cliff.errors import SettingsError
 from bayes_cliff.maps.cells import MIN_SPEED
 
@@ -13,20 +13,19 @@ HELP = "mean log-likelihood per held-out observation (nats) under a map, over th
 
 def add_arguments(parser) -> None:
     parser.add_argument("--map", required=True, metavar="MAP", help="MAP.csv (reference 11 columns) or MAP.nc")
-    parser.add_argument("--data", required=True, metavar="PATH", help="a file or a quoted glob of files")
-    parser.add_argument("--format", required=True, metavar="FMT", help=f"one of: {', '.join(FORMATS)}")
+    common.add_dataset(parser)
     parser.add_argument("--radius", type=float, metavar="M",
                         help="an observation is covered by the nearest map location within this [m] (default: the "
                              "map's radius; for a CSV map, its grid spacing)")
     parser.add_argument("--min-speed", type=float, default=MIN_SPEED, metavar="V",
                         help=f"only moving samples (speed >= V m/s) are scored (default {MIN_SPEED:g})")
-    parser.add_argument("--json", action="store_true", help="print one line of JSON: loglik_mean, n_obs, covered_share")
+    common.add_json(parser, help="print one line of JSON: loglik_mean, n_obs, covered_share")
 
 
 def run(args) -> int:
     from bayes_cliff.data.readers import read
-    from bayes_cliff.maps.cliffmap import read as read_map
-    from bayes_cliff.maps.fit import score
+    from bayes_cliff.maps.io import read as read_map
+    from bayes_cliff.maps.score import score
 
     if args.radius is not None and not args.radius > 0:
         raise SettingsError(f"--radius must be > 0 m (got {args.radius})")

@@ -5,6 +5,8 @@ from __future__ import annotations
 import dataclasses
 import sys
 
+from bayes_cliff.cli import common
+
 HELP = "Train the vanilla LSTM baseline; save weights, normalisation and settings to one file."
 
 #: command-line flag (argparse dest) -> LSTMSettings field; unset flags keep the model TOML's value
@@ -19,16 +21,15 @@ _OVERRIDES = {
 
 
 def add_arguments(parser) -> None:
-    parser.add_argument("--data", required=True, help="track file or a quoted glob of files of one format")
-    parser.add_argument("--format", required=True, help="atc, atc-1hz, thor, thor-magni, eth-ucy or csv")
-    parser.add_argument("--out", required=True, help="weights file to write (npz: weights + normalisation + settings)")
+    common.add_dataset(parser, help="track file or a quoted glob of files of one format")
+    common.add_out(parser, metavar="WEIGHTS", help="weights file to write (npz: weights + normalisation + settings)")
     parser.add_argument(
         "--tracks",
         type=int,
         default=None,
         help="train on N tracks drawn at random (with --seed) from those long enough",
     )
-    parser.add_argument("--seed", type=int, default=0, help="random seed: track draw, initialisation, batches")
+    common.add_seed(parser, help="random seed: track draw, initialisation, batches (default 0)")
     parser.add_argument(
         "--model", default=None, help="model TOML with an [lstm] table (e.g. models/lstm-atc-paper.toml)"
     )
@@ -45,10 +46,10 @@ def run(args) -> int:
 
     from bayes_cliff import config
     from bayes_cliff.data.readers import read
-    from bayes_cliff.predict import lstm
+    from bayes_cliff.prediction import lstm
 
     model_path = str(args.model) if args.model else "<defaults>"
-    settings = config.section(config.load(args.model), "lstm", lstm.LSTMSettings(), model_path)
+    settings = config.table(config.load(args.model), "lstm", source=model_path)
     overrides = {field: getattr(args, dest) for dest, field in _OVERRIDES.items() if getattr(args, dest) is not None}
     settings = dataclasses.replace(settings, **overrides).check()
     trajectories = read(args.data, args.format)

@@ -11,7 +11,7 @@ def shared_data_dir() -> Path:
     env = os.environ.get("BAYES_CLIFF_DATA")
     if env:
         return Path(env)
-    repo = Path(__file__).resolve().parents[1]
+    repo = Path(__file__).resolve().parents[2]  # bayes_cliff/data/paths.py -> the checkout
     for base in (Path.cwd(), repo):
         candidate = base.parent / "shared" / "data"
         if candidate.is_dir():

@@ -35,8 +35,6 @@ from bayes_cliff.errors import DataWarning, SettingsError
 MIN_COUNT = 5
 #: default speed [m/s] below which a sample counts as not moving
 MIN_SPEED = 0.05
-#: largest gathering radius, in grid steps (the stencil of (2·radius/resolution + 1)² bins is held in memory)
-MAX_RADIUS_STEPS = 50
 
 
 class CellObservations(NamedTuple):
@@ -197,6 +195,92 @@ def clean_observations(x, y, heading, speed, *, source: str = "observations"):
     return x[keep], y[keep], theta, speed[keep]
 
 
+def as_ragged(cells, who: str = "this fit") -> RaggedCells:
+    """The :class:`RaggedCells` view of :class:`CellObservations` / :class:`RaggedCells`; ``who`` names the caller
+    in the :class:`~bayes_cliff.errors.SettingsError` for anything else."""
+    if isinstance(cells, (RaggedCells, CellObservations)):
+        return cells.ragged()
+    raise SettingsError(f"{who} needs CellObservations or RaggedCells, got {type(cells).__name__}")
+
+
+class _Bins(NamedTuple):
+    """Observations binned to their nearest grid point: bin key (i − i0)·ny + (j − j0), sorted."""
+
+    order: np.ndarray  # observations sorted by key
+    bins: np.ndarray  # the distinct keys
+    starts: np.ndarray  # first position of each bin in ``order``
+    counts: np.ndarray  # observations per bin
+    i0: int
+    j0: int
+    ny: int
+
+
+def _bin_observations(x, y, resolution: float, origin: tuple[float, float], m: int) -> _Bins:
+    """Bin observations to their nearest grid point, with a margin of ``m`` bins on every side."""
+    ox, oy = origin
+    bi = np.floor((x - ox) / resolution + 0.5).astype(np.int64)
+    bj = np.floor((y - oy) / resolution + 0.5).astype(np.int64)
+    i0, j0 = bi.min() - m, bj.min() - m
+    ny = int(bj.max() - j0 + m + 1)
+    key = (bi - i0) * ny + (bj - j0)
+    order = np.argsort(key, kind="stable")
+    bins, starts, counts = np.unique(key[order], return_index=True, return_counts=True)
+    return _Bins(order, bins, starts, counts, int(i0), int(j0), ny)
+
+
+def _stencil(m: int, ny: int, resolution: float, radius: float) -> np.ndarray:
+    """Key offsets of the (2m+1)² stencil bins that can hold a point within ``radius`` of the centre bin's centre."""
+    offs = np.arange(-m, m + 1)
+    di, dj = np.meshgrid(offs, offs, indexing="ij")
+    near = (np.maximum(np.abs(di) - 0.5, 0) ** 2 + np.maximum(np.abs(dj) - 0.5, 0) ** 2) * resolution**2 <= radius**2
+    return (di[near] * ny + dj[near]).astype(np.int64)
+
+
+def _gather(x, y, moving_sample, b: _Bins, stencil, candidates, *, resolution, radius, origin, min_count, max_pairs):
+    """Members of each candidate cell with at least ``min_count`` moving samples within ``radius``.
+
+    Returns (cell keys, samples of each, moving samples of each, moving sample indices grouped by cell).
+    """
+    ox, oy = origin
+    r2 = radius**2 * (1 + 1e-9)
+    members = []
+    per_cell = max(1, int(b.counts.mean() * len(stencil)))
+    step = max(1, max_pairs // per_cell)
+    for lo in range(0, len(candidates), step):
+        cand = candidates[lo : lo + step]
+        nb = (cand[:, None] + stencil[None, :]).reshape(-1)
+        pos = np.searchsorted(b.bins, nb).clip(0, len(b.bins) - 1)
+        hit = b.bins[pos] == nb
+        cell_of_pair = np.repeat(np.arange(len(cand)), len(stencil))[hit]
+        pos = pos[hit]
+        lengths = b.counts[pos]
+        sample = b.order[_ranges(b.starts[pos], lengths)]
+        cell = np.repeat(cell_of_pair, lengths)
+        ci, cj = np.divmod(cand, b.ny)
+        cx = ox + (ci + b.i0) * resolution
+        cy = oy + (cj + b.j0) * resolution
+        inside = (x[sample] - cx[cell]) ** 2 + (y[sample] - cy[cell]) ** 2 <= r2
+        cell, sample = cell[inside], sample[inside]
+        n_all = np.bincount(cell, minlength=len(cand))
+        mov = moving_sample[sample]
+        n_mov = np.bincount(cell[mov], minlength=len(cand))
+        keep_cell = n_mov >= min_count
+        sel = mov & keep_cell[cell]
+        # `cell` is sorted (pairs are generated cell by cell), so members stay grouped by cell
+        members.append((cand[keep_cell], n_all[keep_cell], n_mov[keep_cell], sample[sel]))
+    return tuple(np.concatenate([mm[i] for mm in members]) for i in range(4))
+
+
+def _check_grid(x, y, resolution: float, radius: float, m: int, max_radius_steps: int) -> None:
+    if radius / resolution > max_radius_steps:
+        raise SettingsError(f"radius {radius:g} m is {radius / resolution:.3g} grid steps of {resolution:g} m; at most "
+                            f"{max_radius_steps} (use a coarser resolution or a smaller radius)")
+    span = max(float(np.ptp(x)), float(np.ptp(y))) / resolution + 2 * m + 2
+    if span**2 >= 2.0**62:  # bin keys (i * ny + j) must fit in int64
+        raise SettingsError(f"a {resolution:g} m grid over x {x.min():.6g} .. {x.max():.6g} m, y {y.min():.6g} .. "
+                            f"{y.max():.6g} m has too many cells (an outlying position? or use a coarser resolution)")
+
+
 def gather_cells(
     x,
     y,
@@ -209,6 +293,7 @@ def gather_cells(
     min_speed: float = MIN_SPEED,
     origin: tuple[float, float] = (0.0, 0.0),
     max_pairs: int = 4_000_000,
+    max_radius_steps: int = 50,
 ) -> RaggedCells:
     """Gather observations into grid cells (flat layout). See the module docstring for the rules.
 
@@ -216,6 +301,8 @@ def gather_cells(
     :param resolution: grid spacing [m]; ``radius`` [m] defaults to it.
     :param origin: a grid point [m]; centres are ``origin + (i, j)·resolution``.
     :param max_pairs: bounds the temporary (cell, candidate sample) pairs held at once (memory).
+    :param max_radius_steps: largest ``radius / resolution`` accepted (the stencil of (2·radius/resolution + 1)²
+        bins is held in memory).
     """
     resolution = float(resolution)
     radius = resolution if radius is None else float(radius)
@@ -227,69 +314,21 @@ def gather_cells(
     if len(x) == 0:
         return empty_cells(resolution, radius)
 
-    if radius / resolution > MAX_RADIUS_STEPS:
-        raise SettingsError(f"radius {radius:g} m is {radius / resolution:.3g} grid steps of {resolution:g} m; at most "
-                            f"{MAX_RADIUS_STEPS} (use a coarser resolution or a smaller radius)")
-    ox, oy = float(origin[0]), float(origin[1])
     m = int(math.floor(radius / resolution + 0.5))
-    span = max(float(np.ptp(x)), float(np.ptp(y))) / resolution + 2 * m + 2
-    if span**2 >= 2.0**62:  # bin keys (i * ny + j) must fit in int64
-        raise SettingsError(f"a {resolution:g} m grid over x {x.min():.6g} .. {x.max():.6g} m, y {y.min():.6g} .. "
-                            f"{y.max():.6g} m has too many cells (an outlying position? or use a coarser resolution)")
-    bi = np.floor((x - ox) / resolution + 0.5).astype(np.int64)
-    bj = np.floor((y - oy) / resolution + 0.5).astype(np.int64)
-    i0, j0 = bi.min() - m, bj.min() - m
-    ny = int(bj.max() - j0 + m + 1)
-    key = (bi - i0) * ny + (bj - j0)
-    order = np.argsort(key, kind="stable")
-    skey = key[order]
-    bins, starts, bin_counts = np.unique(skey, return_index=True, return_counts=True)
-
-    offs = np.arange(-m, m + 1)
-    di, dj = np.meshgrid(offs, offs, indexing="ij")
-    # stencil offsets whose bin can hold a point within the radius of the centre
-    near = (np.maximum(np.abs(di) - 0.5, 0) ** 2 + np.maximum(np.abs(dj) - 0.5, 0) ** 2) * resolution**2 <= radius**2
-    stencil = (di[near] * ny + dj[near]).astype(np.int64)
+    _check_grid(x, y, resolution, radius, m, max_radius_steps)
+    origin = (float(origin[0]), float(origin[1]))
+    b = _bin_observations(x, y, resolution, origin, m)
+    stencil = _stencil(m, b.ny, resolution, radius)
     chunk = max(1, max_pairs // len(stencil))  # bins x stencil pairs, a chunk of bins at a time (bounded memory)
-    candidates = np.unique(np.concatenate([np.unique((bins[lo : lo + chunk, None] + stencil[None, :]).reshape(-1))
-                                           for lo in range(0, len(bins), chunk)]))
-
-    moving_sample = rho >= min_speed
-    r2 = radius**2 * (1 + 1e-9)
-    members = []
-    per_cell = max(1, int(bin_counts.mean() * len(stencil)))
-    step = max(1, max_pairs // per_cell)
-    for lo in range(0, len(candidates), step):
-        cand = candidates[lo : lo + step]
-        nb = (cand[:, None] + stencil[None, :]).reshape(-1)
-        pos = np.searchsorted(bins, nb).clip(0, len(bins) - 1)
-        hit = bins[pos] == nb
-        cell_of_pair = np.repeat(np.arange(len(cand)), len(stencil))[hit]
-        pos = pos[hit]
-        lengths = bin_counts[pos]
-        sample = order[_ranges(starts[pos], lengths)]
-        cell = np.repeat(cell_of_pair, lengths)
-        ci, cj = np.divmod(cand, ny)
-        cx = ox + (ci + i0) * resolution
-        cy = oy + (cj + j0) * resolution
-        inside = (x[sample] - cx[cell]) ** 2 + (y[sample] - cy[cell]) ** 2 <= r2
-        cell, sample = cell[inside], sample[inside]
-        n_all = np.bincount(cell, minlength=len(cand))
-        mov = moving_sample[sample]
-        n_mov = np.bincount(cell[mov], minlength=len(cand))
-        keep_cell = n_mov >= min_count
-        sel = mov & keep_cell[cell]
-        # `cell` is sorted (pairs are generated cell by cell), so members stay grouped by cell
-        members.append((cand[keep_cell], n_all[keep_cell], n_mov[keep_cell], sample[sel]))
-
-    keys = np.concatenate([mm[0] for mm in members])
+    candidates = np.unique(np.concatenate([np.unique((b.bins[lo : lo + chunk, None] + stencil[None, :]).reshape(-1))
+                                           for lo in range(0, len(b.bins), chunk)]))
+    keys, n_all, counts, sample = _gather(x, y, rho >= min_speed, b, stencil, candidates, resolution=resolution,
+                                          radius=radius, origin=origin, min_count=min_count, max_pairs=max_pairs)
     if len(keys) == 0:
         return empty_cells(resolution, radius)
-    n_all = np.concatenate([mm[1] for mm in members])
-    counts = np.concatenate([mm[2] for mm in members]).astype(np.int64)
-    sample = np.concatenate([mm[3] for mm in members])
-    ci, cj = np.divmod(keys, ny)
-    centres = np.stack([ox + (ci + i0) * resolution, oy + (cj + j0) * resolution], -1)
+    counts = counts.astype(np.int64)
+    ci, cj = np.divmod(keys, b.ny)
+    centres = np.stack([origin[0] + (ci + b.i0) * resolution, origin[1] + (cj + b.j0) * resolution], -1)
     values = np.stack([theta[sample], rho[sample]], -1).astype(np.float32)
     values[:, 0] = np.where(values[:, 0] >= np.float32(TWO_PI), np.float32(0.0), values[:, 0])
     return RaggedCells(

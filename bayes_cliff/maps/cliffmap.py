@@ -1,30 +1,38 @@
 """The CLiFF map: per location, a semi-wrapped Gaussian mixture over (heading θ, speed ρ).
 
 A :class:`CliffMap` is a JAX pytree (registered dataclass) so it passes through ``jit``/``vmap``.
-Point maps hold arrays shaped ``(L, K, ...)`` (L locations, K component slots, ``mask`` says which
-slots are used). Posterior maps hold the same fields with a leading ``draw`` axis on the mixture
-parameters (``weights``, ``means``, ``covs``, ``mask``): ``(D, L, K, ...)``.
+Its static field ``n_draws`` says which kind it is, and nothing else does (never the arrays' rank):
+
+* a *point map* (``n_draws is None``) holds the mixture parameters (``weights``, ``means``, ``covs``,
+  ``mask``) shaped ``(L, K, ...)`` (L locations, K component slots, ``mask`` says which slots are used);
+* a *posterior map* (``n_draws = D``) holds them with a leading draw axis, ``(D, L, K, ...)``.
+
+The constructor checks that the arrays agree with ``n_draws``. Code that works on both kinds uses
+:attr:`CliffMap.is_posterior` or :meth:`CliffMap.mixture_draws` (a leading draw axis always, one draw for a
+point map). A posterior map's density is its posterior predictive (the mean of the draws' densities), and
+:meth:`CliffMap.sample` draws from that same predictive.
 
 Units: centres in m, θ in rad wrapped to [0, 2π), ρ in m/s, covariances over (θ, ρ).
 
-The reference CSV (the published CLiFF-map toolchain's format) has 11 columns per component, no
-header: ``x, y, θ, ρ, Σ_θθ, Σ_θρ, Σ_ρθ, Σ_ρρ, weight, motion_ratio, observation_ratio``.
+The in-memory table (:meth:`CliffMap.from_table`, :meth:`CliffMap.to_table`) has the columns of the reference
+CSV (:mod:`bayes_cliff.maps.io` reads and writes the files), one row per component:
+``x, y, θ, ρ, Σ_θθ, Σ_θρ, Σ_ρθ, Σ_ρρ, weight, motion_ratio, observation_ratio``.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import warnings
-from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pandas as pd
+from jax.scipy.special import logsumexp
 
-from bayes_cliff.angles import TWO_PI, circular_mean, wrap_positive
-from bayes_cliff.atomic import atomic_path
+from bayes_cliff.angles import circular_mean, wrap_positive
 from bayes_cliff.errors import DataWarning, InputError
+from bayes_cliff.maps.distributions import swgmm
 
 #: column names of the 11-column reference table, in file order
 TABLE_COLUMNS = (
@@ -34,10 +42,9 @@ TABLE_COLUMNS = (
 #: smallest eigenvalue a covariance may have after repair / fitting (rad², (m/s)²)
 COV_FLOOR = 1e-6
 
-
 @dataclasses.dataclass(frozen=True)
 class CliffMap:
-    """A CLiFF map (point estimate, or posterior draws along a leading ``draw`` axis).
+    """A CLiFF map: a point estimate (``n_draws is None``) or ``n_draws`` posterior draws (leading draw axis).
 
     Attributes:
         centres: (L, 2) location coordinates [m].
@@ -50,6 +57,7 @@ class CliffMap:
         counts: (L,) int32, observations gathered by the location.
         resolution: grid spacing [m] (static).
         radius: gathering radius used when fitting [m] (static).
+        n_draws: D, the number of posterior draws, or ``None`` for a point map (static).
     """
 
     centres: jax.Array
@@ -62,6 +70,20 @@ class CliffMap:
     counts: jax.Array
     resolution: float = 1.0
     radius: float = 1.0
+    n_draws: int | None = None
+
+    def __post_init__(self):
+        """Check that the mixture arrays have the draw axis ``n_draws`` says (concrete arrays only: inside
+        ``jit``/``vmap`` the leaves are tracers or axis specifications)."""
+        lead = () if self.n_draws is None else (self.n_draws,)
+        for name, event in (("weights", 1), ("means", 2), ("covs", 3), ("mask", 1)):
+            a = getattr(self, name)
+            if not isinstance(a, (np.ndarray, jax.Array)) or isinstance(a, jax.core.Tracer):
+                continue
+            if a.ndim != len(lead) + 1 + event or tuple(a.shape[: len(lead)]) != lead:
+                kind = "a point map (n_draws=None)" if self.n_draws is None else f"{self.n_draws} draws"
+                raise ValueError(f"CliffMap.{name} has shape {tuple(a.shape)}, which does not fit {kind}; a posterior "
+                                 "map has a leading draw axis and says so with n_draws=D")
 
     # ---------------------------------------------------------------- shape
     @property
@@ -74,67 +96,95 @@ class CliffMap:
         return int(self.weights.shape[-1])
 
     @property
-    def n_draws(self) -> int | None:
-        """Number of posterior draws, or ``None`` for a point map."""
-        return int(self.weights.shape[0]) if self.weights.ndim == 3 else None
+    def is_posterior(self) -> bool:
+        """True for a posterior map (leading draw axis of ``n_draws``), False for a point map."""
+        return self.n_draws is not None
 
     def n_active_components(self) -> int:
         """Number of used component slots (of the point map, or of the posterior mean)."""
-        mask = self.mask if self.n_draws is None else self.mask[0]
+        mask = self.mask[0] if self.is_posterior else self.mask
         return int(np.asarray(mask).sum())
+
+    def mixture_draws(self) -> tuple[jax.Array, jax.Array, jax.Array, jax.Array]:
+        """(weights, means, covs, mask) with a leading draw axis: (D, L, K, ...), or (1, L, K, ...) for a point map."""
+        fields = (self.weights, self.means, self.covs, self.mask)
+        return fields if self.is_posterior else tuple(a[None] for a in fields)
 
     def draw(self, i: int) -> CliffMap:
         """The ``i``-th posterior draw as a point map."""
-        if self.n_draws is None:
+        if not self.is_posterior:
             raise ValueError("draw() needs a posterior map; this is a point map")
         return dataclasses.replace(
-            self, weights=self.weights[i], means=self.means[i], covs=self.covs[i], mask=self.mask[i]
+            self, weights=self.weights[i], means=self.means[i], covs=self.covs[i], mask=self.mask[i], n_draws=None
+        )
+
+    def take(self, index) -> CliffMap:
+        """The locations at ``index`` (in that order), of every draw; ratios and counts are kept as they are."""
+        idx = np.asarray(index, np.int64).reshape(-1)
+        at = (lambda a: a[:, idx]) if self.is_posterior else (lambda a: a[idx])
+        return dataclasses.replace(
+            self, centres=self.centres[idx], weights=at(self.weights), means=at(self.means), covs=at(self.covs),
+            mask=at(self.mask), observation_ratio=self.observation_ratio[idx], motion_ratio=self.motion_ratio[idx],
+            counts=self.counts[idx],
         )
 
     def posterior_mean(self) -> CliffMap:
-        """Point map from the draws: circular mean of θ, arithmetic mean of the rest."""
-        if self.n_draws is None:
+        """Point map from the draws: circular mean of θ, arithmetic mean of the rest (a point map: itself)."""
+        if not self.is_posterior:
             return self
         theta = self.means[..., 0]
         mean_theta = wrap_positive(circular_mean(theta, axis=0))
         means = jnp.stack([mean_theta, self.means[..., 1].mean(0)], axis=-1)
         weights = self.weights.mean(0)
         weights = weights / jnp.maximum(weights.sum(-1, keepdims=True), 1e-30)
-        return dataclasses.replace(self, weights=weights, means=means, covs=self.covs.mean(0), mask=self.mask[0])
+        return dataclasses.replace(self, weights=weights, means=means, covs=self.covs.mean(0), mask=self.mask[0],
+                                   n_draws=None)
 
     def to_datatree(self):
         """Posterior maps as an ArviZ ``xarray.DataTree`` (group ``posterior``, dims chain, draw, cell, component).
 
         Headings are unwrapped to within ±π of their circular mean so that ``az.summary``, ESS and R-hat are
-        right; take ``mod 2π`` for values in [0, 2π). Point maps: use :func:`to_dataset`.
+        right; take ``mod 2π`` for values in [0, 2π). Point maps: use :func:`bayes_cliff.maps.io.to_dataset`.
         """
-        if self.n_draws is None:
-            raise ValueError("to_datatree() needs a posterior map (engine='svi'); use cliffmap.to_dataset() here")
-        from bayes_cliff.maps.svi import posterior_datatree
+        if not self.is_posterior:
+            raise ValueError("to_datatree() needs a posterior map (engine='svi'); use maps.io.to_dataset() here")
+        # posterior.py builds on this module (it makes maps from draws), so the method imports it when called
+        from bayes_cliff.maps.posterior import posterior_datatree
 
         return posterior_datatree(self)
 
     # ---------------------------------------------------------------- densities
     def mixture(self):
         """The SWGMM of every location as one batched NumPyro ``MixtureSameFamily`` (batch ``([D,] L)``)."""
-        from bayes_cliff.maps.distributions import swgmm
-
         return swgmm(self.weights, self.means, self.covs, self.mask)
 
     def log_prob(self, theta, rho, location_index):
-        """log p(θ, ρ | location) [log of 1/(rad·m/s)] for arrays of equal shape; point maps only."""
-        if self.n_draws is not None:
-            raise ValueError("log_prob() needs a point map; use posterior_mean() or draw(i)")
-        return _log_prob_at(self.weights, self.means, self.covs, self.mask, jnp.asarray(theta, jnp.float32),
-                            jnp.asarray(rho, jnp.float32), jnp.asarray(location_index))
+        """log p(θ, ρ | location) [log of 1/(rad·m/s)] for arrays of equal shape.
+
+        A posterior map gives the posterior predictive density, log((1/D) Σ_d p_d(θ, ρ | location)).
+        """
+        theta, rho = jnp.asarray(theta, jnp.float32), jnp.asarray(rho, jnp.float32)
+        idx = jnp.asarray(location_index)
+        if not self.is_posterior:
+            return _log_prob_at(self.weights, self.means, self.covs, self.mask, theta, rho, idx)
+        lps = jnp.stack([_log_prob_at(self.weights[d], self.means[d], self.covs[d], self.mask[d], theta, rho, idx)
+                         for d in range(self.n_draws)])
+        return logsumexp(lps, axis=0) - np.log(self.n_draws)
 
     def sample(self, location_index, key: jax.Array, sample_shape: tuple[int, ...] = ()):
-        """Draw (θ, ρ) at the given location(s); returns (..., 2) with θ wrapped to [0, 2π)."""
+        """Draw (θ, ρ) at the given location(s); returns ``sample_shape + shape(location_index) + (2,)``, θ in [0, 2π).
+
+        A point map draws a component k from the location's weights, then (θ, ρ) from component k. A posterior
+        map draws from the posterior predictive: for every value, first a map draw d uniformly from the D
+        draws, then k from draw d's weights at that location, then (θ, ρ) from draw d's component k (the draw,
+        the location and the component are always taken together).
+        """
         idx = jnp.asarray(location_index)
-        sub = dataclasses.replace(
-            self, weights=self.weights[idx], means=self.means[idx], covs=self.covs[idx], mask=self.mask[idx]
-        )
-        return sub.mixture().sample(key, sample_shape)
+        if not self.is_posterior:
+            return swgmm(self.weights[idx], self.means[idx], self.covs[idx], self.mask[idx]).sample(key, sample_shape)
+        k_draw, k_value = jax.random.split(key)
+        d = jax.random.randint(k_draw, tuple(sample_shape) + idx.shape, 0, self.n_draws)
+        return swgmm(self.weights[d, idx], self.means[d, idx], self.covs[d, idx], self.mask[d, idx]).sample(k_value)
 
     # ---------------------------------------------------------------- construction
     @classmethod
@@ -242,7 +292,7 @@ class CliffMap:
         )
 
     def to_table(self) -> pd.DataFrame:
-        """The 11-column reference table, one row per used component (point maps only)."""
+        """The 11-column reference table, one row per used component (a posterior map: of its posterior mean)."""
         cmap = self.posterior_mean()
         mask = np.asarray(cmap.mask)
         loc, slot = np.nonzero(mask)
@@ -267,8 +317,6 @@ class CliffMap:
 
 @jax.jit
 def _log_prob_at(weights, means, covs, mask, theta, rho, idx):
-    from bayes_cliff.maps.distributions import swgmm
-
     value = jnp.stack([wrap_positive(theta), rho], -1)
     return swgmm(weights[idx], means[idx], covs[idx], mask[idx]).log_prob(value)
 
@@ -276,7 +324,7 @@ def _log_prob_at(weights, means, covs, mask, theta, rho, idx):
 jax.tree_util.register_dataclass(
     CliffMap,
     data_fields=["centres", "weights", "means", "covs", "mask", "observation_ratio", "motion_ratio", "counts"],
-    meta_fields=["resolution", "radius"],
+    meta_fields=["resolution", "radius", "n_draws"],
 )
 
 
@@ -309,144 +357,3 @@ def repair_covariances(covs: np.ndarray, mask: np.ndarray | None = None, floor: 
     out = np.where(low[..., None, None], fixed, sym)
     used = bad if mask is None else bad & np.asarray(mask, bool)
     return out, int(used.sum())
-
-
-# -------------------------------------------------------------------- reference CSV
-def read_table(path: str | Path) -> pd.DataFrame:
-    """Read a reference 11-column CLiFF CSV (no header) into a table with :data:`TABLE_COLUMNS`.
-
-    Bad cells (wrong column count, text, NaN/inf) raise :class:`InputError` naming row and column.
-    """
-    path = Path(path)
-    if not path.is_file():
-        raise InputError(str(path), "map file not found")
-    if path.stat().st_size == 0:
-        raise InputError(str(path), "map file is empty")
-    with path.open() as fh:
-        lines = fh.read().splitlines()
-    rows = [(i + 1, line) for i, line in enumerate(lines) if line.strip()]
-    if not rows:
-        raise InputError(str(path), "map file has no rows")
-    sep = "," if "," in rows[0][1] else None
-    fields = [line.split(sep) for _, line in rows]
-    for (lineno, _), f in zip(rows, fields, strict=True):
-        if len(f) != 11:
-            raise InputError(str(path), f"expected 11 columns (x, y, θ, ρ, Σ×4, weight, motion ratio, observation "
-                             f"ratio), found {len(f)}", row=lineno)
-    table = pd.DataFrame(fields, columns=list(TABLE_COLUMNS))
-    values = table.apply(lambda col: pd.to_numeric(col.str.strip(), errors="coerce"))
-    bad = ~np.isfinite(values.to_numpy(np.float64))
-    if bad.any():
-        r, c = np.argwhere(bad)[0]
-        raw = fields[r][c].strip()
-        what = "is not a finite number" if raw.lower() in {"nan", "inf", "-inf", "+inf"} else "is not a number"
-        raise InputError(str(path), f"value {raw!r} {what}", row=rows[r][0], column=f"{TABLE_COLUMNS[c]} ({c + 1})")
-    theta = values["theta"].to_numpy(np.float64)
-    bad = np.abs(theta) > TWO_PI + 1e-6
-    if bad.any():
-        r = int(np.argmax(bad))
-        raise InputError(str(path), f"heading {theta[r]:.6g} is outside [-2pi, 2pi] rad: is this map's θ in degrees? "
-                         "the reference CSV stores radians", row=rows[r][0], column="theta (3)")
-    return values.astype(np.float64)
-
-
-def read_csv(path: str | Path, *, resolution: float | None = None, radius: float | None = None) -> CliffMap:
-    """Load a reference 11-column CLiFF CSV as a :class:`CliffMap` (repairs are warned and counted)."""
-    return CliffMap.from_table(read_table(path), resolution=resolution, radius=radius, source=str(path))
-
-
-def write_csv(cmap: CliffMap, path: str | Path) -> None:
-    """Write the reference 11-column CSV (no header), readable by the published CLiFF-LHMP code."""
-    table = cmap.to_table()
-    with atomic_path(path) as tmp:
-        table.to_csv(tmp, header=False, index=False, float_format="%.9g")
-
-
-# -------------------------------------------------------------------- xarray / NetCDF
-def to_dataset(cmap: CliffMap):
-    """The map as an ``xarray.Dataset`` with dims ``cell``, ``component`` (+ ``chain``, ``draw`` for posteriors).
-
-    Variables: ``weight``, ``theta``, ``rho``, ``cov`` (dims ``..., var, var2`` over (θ, ρ)), ``active``;
-    per cell: ``x``, ``y`` (coordinates), ``observation_ratio``, ``motion_ratio``, ``count``.
-    """
-    import xarray as xr
-
-    lead = () if cmap.n_draws is None else ("chain", "draw")
-
-    def arr(a):
-        a = np.asarray(a)
-        return a if cmap.n_draws is None else a[None]
-
-    comp = (*lead, "cell", "component")
-    ds = xr.Dataset(
-        {
-            "weight": (comp, arr(cmap.weights)),
-            "theta": (comp, arr(cmap.means[..., 0])),
-            "rho": (comp, arr(cmap.means[..., 1])),
-            "cov": ((*comp, "var", "var2"), arr(cmap.covs)),
-            "active": (comp, arr(cmap.mask)),
-            "observation_ratio": (("cell",), np.asarray(cmap.observation_ratio)),
-            "motion_ratio": (("cell",), np.asarray(cmap.motion_ratio)),
-            "count": (("cell",), np.asarray(cmap.counts)),
-        },
-        coords={
-            "x": (("cell",), np.asarray(cmap.centres[:, 0])),
-            "y": (("cell",), np.asarray(cmap.centres[:, 1])),
-            "var": ["theta", "rho"],
-            "var2": ["theta", "rho"],
-        },
-        attrs={"resolution": cmap.resolution, "radius": cmap.radius, "units": "theta rad [0, 2pi), rho m/s, x/y m"},
-    )
-    return ds
-
-
-def from_dataset(ds) -> CliffMap:
-    """Inverse of :func:`to_dataset` (chains are stacked into one ``draw`` axis)."""
-    posterior = "draw" in ds.dims
-    if posterior:
-        ds = ds.stack(_d=("chain", "draw")).transpose("_d", ...) if "chain" in ds.dims else ds.transpose("draw", ...)
-    f32 = lambda v: jnp.asarray(np.asarray(v), jnp.float32)  # noqa: E731
-    means = np.stack([np.asarray(ds["theta"]), np.asarray(ds["rho"])], axis=-1)
-    return CliffMap(
-        centres=f32(np.stack([ds["x"].values, ds["y"].values], -1)),
-        weights=f32(ds["weight"]),
-        means=f32(means),
-        covs=f32(ds["cov"]),
-        mask=jnp.asarray(np.asarray(ds["active"]).astype(bool)),
-        observation_ratio=f32(ds["observation_ratio"]),
-        motion_ratio=f32(ds["motion_ratio"]),
-        counts=jnp.asarray(np.asarray(ds["count"]), jnp.int32),
-        resolution=float(ds.attrs.get("resolution", 1.0)),
-        radius=float(ds.attrs.get("radius", 1.0)),
-    )
-
-
-def write(cmap: CliffMap, path: str | Path) -> None:
-    """Save by suffix: ``.csv`` (reference 11 columns; a posterior is saved as its mean) or ``.nc`` (NetCDF)."""
-    path = Path(path)
-    if path.suffix.lower() == ".csv":
-        write_csv(cmap, path)
-    elif path.suffix.lower() in (".nc", ".netcdf"):
-        ds = to_dataset(cmap)
-        ds["active"] = ds["active"].astype(np.int8)
-        with atomic_path(path) as tmp:
-            ds.to_netcdf(tmp, engine="h5netcdf")
-    else:
-        raise InputError(str(path), "map files end in .csv (reference format) or .nc (NetCDF)")
-
-
-def read(path: str | Path, *, resolution: float | None = None, radius: float | None = None) -> CliffMap:
-    """Load a map by suffix: ``.csv`` (reference 11 columns) or ``.nc`` (written by :func:`write`)."""
-    path = Path(path)
-    if path.suffix.lower() in (".nc", ".netcdf"):
-        import xarray as xr
-
-        if not path.is_file():
-            raise InputError(str(path), "map file not found")
-        try:
-            with xr.open_dataset(path, engine="h5netcdf") as ds:
-                cmap = from_dataset(ds.load())
-        except (OSError, KeyError, ValueError) as err:
-            raise InputError(str(path), f"not a bayes-cliff map NetCDF ({err})") from None
-        return cmap
-    return read_csv(path, resolution=resolution, radius=radius)

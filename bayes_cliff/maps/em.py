@@ -30,6 +30,8 @@ peak memory is bounded by the bucket size, not by cells × largest cell. EM runs
 steps; between rounds the unfinished cells are repacked into fewer buckets (same shape, no recompilation), so
 a slow cell does not hold up a full bucket. Inside, arrays are (row, obs) per component and winding
 (observation axis last; components and windings unrolled, no vmap); float32.
+
+The plain per-cell NumPy reference of the same EM is :func:`bayes_cliff.loops.em.fit_em_loop` (tests, benchmarks).
 """
 
 from __future__ import annotations
@@ -46,14 +48,12 @@ from jax import lax
 
 from bayes_cliff.angles import TWO_PI, wrap_pi, wrap_positive
 from bayes_cliff.errors import DataWarning, SettingsError
-from bayes_cliff.maps.cells import CellObservations, RaggedCells, _ranges, numpy_rng, pack_rows, row_buckets
+from bayes_cliff.maps.cells import CellObservations, RaggedCells, _ranges, as_ragged, numpy_rng, pack_rows, row_buckets
 from bayes_cliff.maps.cliffmap import COV_FLOOR, CliffMap
 from bayes_cliff.maps.priors import Priors
 
 _LOG_2PI = float(np.log(TWO_PI))
 _DEAD_LOGW = -1e30
-#: smallest bucket (rows) for small data, so that small fits share a few compiled shapes
-_MIN_BUCKET_ROWS = 128
 
 
 class EMParams(NamedTuple):
@@ -119,17 +119,6 @@ class EMInfo(NamedTuple):
     converged: np.ndarray
     log_posterior: np.ndarray
     trace: np.ndarray
-
-
-def _check_priors(priors: Priors) -> None:
-    if priors.n_components < 1:
-        raise SettingsError(f"[priors] n_components must be >= 1 (got {priors.n_components})")
-    if not priors.dirichlet_alpha > 0:
-        raise SettingsError(f"[priors] dirichlet_alpha must be > 0 (got {priors.dirichlet_alpha})")
-    if not (priors.speed_sd > 0 and priors.theta_sd > 0 and priors.rho_sd > 0):
-        raise SettingsError("[priors] speed_sd, theta_sd and rho_sd must be > 0")
-    if not priors.cov_df > 3:
-        raise SettingsError(f"[priors] cov_df must be > 3 so that the prior mean of Σ exists (got {priors.cov_df})")
 
 
 # ------------------------------------------------------------------------------------------------ E-step
@@ -336,7 +325,7 @@ def kmeans_init(sub, sub_mask, rng: np.random.Generator, priors: Priors, lloyd_i
     return stats, params
 
 
-def _subsample(cells: RaggedCells, size: int, rng: np.random.Generator):
+def init_subsample(cells: RaggedCells, size: int, rng: np.random.Generator):
     """A random subsample of each cell for k-means++ (C, S, 2) and its mask: all of a cell with <= S
     observations, else S draws with replacement (vectorised over cells)."""
     s = int(max(1, min(size, cells.counts.max(initial=1))))
@@ -399,12 +388,6 @@ def _next_pow2(n: int) -> int:
     return 1 << max(0, int(n - 1).bit_length())
 
 
-def _as_ragged(cells) -> RaggedCells:
-    if isinstance(cells, (RaggedCells, CellObservations)):
-        return cells.ragged()
-    raise SettingsError(f"fit_em needs grid.CellObservations or grid.RaggedCells, got {type(cells).__name__}")
-
-
 def _pad_to(a, n: int, fill=0):
     a = np.asarray(a)
     out = np.full((n,) + a.shape[1:], fill, a.dtype)
@@ -413,19 +396,19 @@ def _pad_to(a, n: int, fill=0):
 
 
 def _run_buckets(cells: RaggedCells, priors: Priors, key, *, max_iter, tol, windings, row_length, bucket_slots,
-                 init_size, lloyd_iters, round_steps, progress):
+                 init_size, lloyd_iters, round_steps, progress, min_bucket_rows: int = 128):
     """Shuffle, initialise, pack, bucket and run EM in rounds; returns (EMParams numpy (C, K, ...), EMInfo)."""
     from tqdm.auto import tqdm
 
-    _check_priors(priors)
+    priors.check()
     if windings < 0 or max_iter < 0 or round_steps < 1 or row_length < 1:
         raise SettingsError("windings and max_iter must be >= 0, round_steps and row_length >= 1")
     rng = numpy_rng(key)
-    st, par = kmeans_init(*_subsample(cells, init_size, rng), rng, priors, lloyd_iters)
+    st, par = kmeans_init(*init_subsample(cells, init_size, rng), rng, priors, lloyd_iters)
     packed = pack_rows(cells, row_length)
     rows_per_bucket = max(1, bucket_slots // row_length)
     if len(packed.row_cell) <= rows_per_bucket:  # small data: a smaller bucket, from few shapes (128, 256, ...)
-        rows_per_bucket = min(rows_per_bucket, max(_MIN_BUCKET_ROWS, _next_pow2(len(packed.row_cell))))
+        rows_per_bucket = min(rows_per_bucket, max(min_bucket_rows, _next_pow2(len(packed.row_cell))))
     prior = PriorArrays.of(priors)
     c = cells.n_cells
     w, mu, cov, alive = (np.array(a) for a in par)
@@ -519,7 +502,8 @@ def to_cliffmap(cells: RaggedCells | CellObservations, params: EMParams, *, sour
     )
 
 
-def _empty(cells: RaggedCells, priors: Priors, max_iter: int, return_info: bool, source: str):
+def empty_fit(cells: RaggedCells, priors: Priors, max_iter: int, return_info: bool, source: str):
+    """The empty map (and an empty :class:`EMInfo` with ``return_info``) of a fit to zero cells, warned."""
     warnings.warn(f"{source}: no cell has enough moving observations; the map is empty", DataWarning, stacklevel=3)
     cmap = CliffMap.empty(cells.resolution, cells.radius, max(int(priors.n_components), 1))
     info = EMInfo(np.zeros(0, np.int64), np.zeros(0, bool), np.zeros(0), np.zeros((max_iter + 1, 0)))
@@ -539,6 +523,7 @@ def fit_em(
     init_size: int = 256,
     lloyd_iters: int = 10,
     round_steps: int = 20,
+    min_bucket_rows: int = 128,
     progress: bool = True,
     return_info: bool = False,
 ):
@@ -553,155 +538,23 @@ def fit_em(
         a cell larger than a bucket gets a bucket of its own, a new shape to compile).
     :param init_size: subsample per cell for k-means++; ``lloyd_iters``: Lloyd steps after it.
     :param round_steps: EM steps per round; unfinished cells are repacked between rounds.
+    :param min_bucket_rows: the smallest bucket (rows) when all rows fit in one, so that small fits share a few
+        compiled shapes (128, 256, ...).
     :param progress: tqdm bar over buckets (stderr).
     :param return_info: also return an :class:`EMInfo` (iterations, convergence, log posterior trace).
     """
     if key is None:
         raise SettingsError("fit_em needs a jax.random key (key=jax.random.key(seed))")
     priors = Priors() if priors is None else priors
-    cells = _as_ragged(cells)
+    cells = as_ragged(cells, "fit_em")
     if cells.n_cells == 0:
-        return _empty(cells, priors, max_iter, return_info, "EM")
+        return empty_fit(cells, priors, max_iter, return_info, "EM")
     params, info = _run_buckets(
         cells, priors, key, max_iter=max_iter, tol=tol, windings=windings, row_length=row_length,
         bucket_slots=bucket_slots, init_size=init_size, lloyd_iters=lloyd_iters, round_steps=round_steps,
-        progress=progress,
+        progress=progress, min_bucket_rows=min_bucket_rows,
     )
     cmap = to_cliffmap(cells, params)
-    return (cmap, info) if return_info else cmap
-
-
-# ------------------------------------------------------------------------------------------------ reference loop
-def _np_log_prior(w, mu, cov, alive, priors: Priors) -> float:
-    alpha, m0, s0, nu, k = priors.dirichlet_alpha, priors.speed_mean, priors.speed_sd, priors.cov_df, len(w)
-    psi = np.asarray(priors.psi())
-    out = (alpha - 1) * np.log(w[alive]).sum() + math.lgamma(k * alpha) - k * math.lgamma(alpha)
-    z = (mu[alive, 1] - m0) / s0
-    out += (-0.5 * z * z - np.log(s0) - 0.5 * _LOG_2PI - _LOG_2PI).sum()
-    half = 0.5 * nu
-    const = half * np.log(np.linalg.det(psi)) - nu * np.log(2) - (
-        0.5 * np.log(np.pi) + math.lgamma(half) + math.lgamma(half - 0.5)
-    )
-    c = cov[alive]
-    iw = const - 0.5 * (nu + 3) * np.log(np.linalg.det(c)) - 0.5 * np.einsum("ij,kji->k", psi, np.linalg.inv(c))
-    return float(out + iw.sum())
-
-
-def _np_e_step(x, w, mu, cov, alive, windings: int):
-    """One cell's E-step in NumPy: (n, s1, s2) over all K slots (0 on dead ones) and the log likelihood."""
-    k = len(w)
-    ka = np.flatnonzero(alive)
-    shifts = np.arange(-windings, windings + 1)
-    d_t = wrap_pi(x[None, :, 0] - mu[ka, 0:1])  # (Ka, n)
-    d_r = x[None, :, 1] - mu[ka, 1:2]
-    c = cov[ka]
-    a = np.sqrt(c[:, 0, 0])[:, None]
-    b = (c[:, 1, 0] / a[:, 0])[:, None]
-    cc = np.sqrt(c[:, 1, 1] - b[:, 0] ** 2)[:, None]
-    base = np.log(w[ka])[:, None] - np.log(a) - np.log(cc) - _LOG_2PI
-    dt_j = d_t[None] + TWO_PI * shifts[:, None, None]  # (J, Ka, n)
-    z1 = dt_j / a
-    z2 = (d_r[None] - b * z1) / cc
-    lp = base[None] - 0.5 * (z1 * z1 + z2 * z2)
-    top = lp.max((0, 1))
-    e = np.exp(lp - top)
-    z = e.sum((0, 1))
-    r = e / z
-    n, s1, s2 = np.zeros(k), np.zeros((k, 2)), np.zeros((k, 2, 2))
-    n[ka] = r.sum((0, 2))
-    s1[ka, 0] = (r * dt_j).sum((0, 2))
-    s1[ka, 1] = (r * d_r[None]).sum((0, 2))
-    s2[ka, 0, 0] = (r * dt_j * dt_j).sum((0, 2))
-    s2[ka, 0, 1] = s2[ka, 1, 0] = (r * dt_j * d_r[None]).sum((0, 2))
-    s2[ka, 1, 1] = (r * d_r[None] ** 2).sum((0, 2))
-    return n, s1, s2, float((top + np.log(z)).sum())
-
-
-def _np_m_step(n, s1, s2, count, w, mu, cov, alive, priors: Priors):
-    """One cell's ECM M-step in NumPy (same rules as :func:`m_step`)."""
-    alpha, m0, s0, nu = priors.dirichlet_alpha, priors.speed_mean, priors.speed_sd, priors.cov_df
-    psi = np.asarray(priors.psi())
-    wnum = np.where(alive, np.maximum(n + alpha - 1, 0), 0.0)
-    if wnum.sum() <= 0 and count > 0:
-        wnum[np.argmax(np.where(alive, n, -1.0))] = 1.0
-    live = wnum > 0
-    w = wnum / max(wnum.sum(), 1e-30)
-    mu, cov = mu.copy(), cov.copy()
-    for j in np.flatnonzero(live):
-        if n[j] <= 1e-6:
-            delta = np.zeros(2)
-        else:
-            prec = np.linalg.inv(cov[j])
-            amat = n[j] * prec + np.diag([0.0, 1 / s0**2])
-            bvec = prec @ s1[j] + np.array([0.0, (m0 - mu[j, 1]) / s0**2])
-            delta = np.linalg.solve(amat, bvec)
-        outer = np.outer(s1[j], delta)
-        scatter = s2[j] - outer - outer.T + n[j] * np.outer(delta, delta) if n[j] > 1e-6 else np.zeros((2, 2))
-        c = (psi + scatter) / (nu + 3 + n[j])
-        cov[j] = c + max(COV_FLOOR - np.linalg.eigvalsh(c)[0], 0) * np.eye(2)
-        mu[j] = mu[j] + delta
-        mu[j, 0] = wrap_positive(mu[j, 0])
-    return w, mu, cov, live
-
-
-def _np_em_cell(x, stats0, params0, priors: Priors, max_iter: int, tol: float, windings: int):
-    """Plain NumPy (float64) EM of one cell from its k-means statistics; same steps and stopping rule as fit_em."""
-    n, s1, s2 = stats0
-    w, mu, cov, alive = params0
-    trace, converged, lp_prev = [], False, None
-    for it in range(max_iter + 1):
-        w, mu, cov, alive = _np_m_step(n, s1, s2, len(x), w, mu, cov, alive, priors)
-        n, s1, s2, loglik = _np_e_step(x, w, mu, cov, alive, windings)
-        lp = loglik + _np_log_prior(w, mu, cov, alive, priors)
-        trace.append(lp)
-        if it > 0 and abs(lp - lp_prev) <= tol * max(abs(lp), len(x), 1):
-            converged = True
-            break
-        lp_prev = lp
-    return (w, mu, cov, alive), it, converged, np.asarray(trace)
-
-
-def fit_em_loop(
-    cells: CellObservations | RaggedCells,
-    priors: Priors | None = None,
-    key: jax.Array | None = None,
-    *,
-    max_iter: int = 200,
-    tol: float = 1e-5,
-    windings: int = 1,
-    init_size: int = 256,
-    lloyd_iters: int = 10,
-    return_info: bool = False,
-):
-    """Reference: the same MAP-EM as :func:`fit_em` as a plain per-cell NumPy loop (float64; slow).
-
-    It starts from the same k-means++ initialisation as :func:`fit_em` for the same ``key`` (the initialisation is
-    shared code), then runs each cell's EM in its own Python loop. For tests and the speed benchmark.
-    """
-    if key is None:
-        raise SettingsError("fit_em_loop needs a jax.random key")
-    priors = Priors() if priors is None else priors
-    _check_priors(priors)
-    cells = _as_ragged(cells)
-    if cells.n_cells == 0:
-        return _empty(cells, priors, max_iter, return_info, "EM loop")
-    rng = numpy_rng(key)
-    st, par = kmeans_init(*_subsample(cells, init_size, rng), rng, priors, lloyd_iters)
-    k, c = priors.n_components, cells.n_cells
-    out = EMParams(np.zeros((c, k)), np.zeros((c, k, 2)), np.tile(np.eye(2), (c, k, 1, 1)), np.zeros((c, k), bool))
-    n_iter, conv, lp = np.zeros(c, np.int64), np.zeros(c, bool), np.zeros(c)
-    trace = np.full((max_iter + 1, c), np.nan)
-    f64 = partial(np.asarray, dtype=np.float64)
-    for i in range(c):
-        stats0 = (f64(st.n[i]), f64(st.s1[i]), f64(st.s2[i]))
-        params0 = (f64(par.weights[i]), f64(par.means[i]), f64(par.covs[i]), np.asarray(par.alive[i]))
-        (w, mu, cov, alive), it, cv, tr = _np_em_cell(f64(cells.cell(i)), stats0, params0, priors, max_iter, tol,
-                                                      windings)
-        out.weights[i], out.means[i], out.covs[i], out.alive[i] = w, mu, cov, alive
-        n_iter[i], conv[i], lp[i] = it, cv, tr[-1]
-        trace[: len(tr), i] = tr
-    cmap = to_cliffmap(cells, out, source="EM loop")
-    info = EMInfo(n_iter=n_iter, converged=conv, log_posterior=lp, trace=trace)
     return (cmap, info) if return_info else cmap
 
 
@@ -713,5 +566,5 @@ def initial_params(cells, priors: Priors | None = None, key: jax.Array | None = 
     opts = {"windings": 1, "row_length": 64, "bucket_slots": 2**15, "init_size": 256, "lloyd_iters": 10, "tol": 1e-5,
             "round_steps": 20}
     opts.update(kwargs, max_iter=0, progress=False)
-    params, _ = _run_buckets(_as_ragged(cells), priors, key, **opts)
+    params, _ = _run_buckets(as_ragged(cells, "initial_params"), priors, key, **opts)
     return params

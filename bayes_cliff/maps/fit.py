@@ -1,5 +1,7 @@
 """Fitting a CLiFF map to trajectories: gridding + per-cell SWGMM fits (EM = MAP, SVI = posterior).
 
+Held-out scoring of a map is :func:`bayes_cliff.maps.score.score`.
+
 The ``[grid]``, ``[priors]`` and ``[fit]`` tables of a ``models/*.toml`` configure it (defaults below and in
 ``models/default.toml``); explicit keyword arguments override the configuration.
 """
@@ -18,6 +20,7 @@ from bayes_cliff import config as config_mod
 from bayes_cliff.errors import DataWarning, SettingsError
 from bayes_cliff.maps.cells import MIN_COUNT, MIN_SPEED, RaggedCells, gather_cells
 from bayes_cliff.maps.cliffmap import CliffMap
+from bayes_cliff.maps.em import fit_em
 from bayes_cliff.maps.priors import Priors
 
 ENGINES = ("em", "svi")
@@ -84,8 +87,6 @@ def settings(config: dict[str, Any] | str | None = None, source: str = "<model>"
 
 def _check_values(s: Settings, source: str) -> None:
     """SettingsError naming the configuration for a value out of range (before any data are read)."""
-    from bayes_cliff.maps.em import _check_priors
-
     g, f = s.grid, s.fit
     problems = []
     if not (g.resolution > 0 and (g.radius is None or g.radius > 0)):
@@ -95,7 +96,7 @@ def _check_values(s: Settings, source: str) -> None:
     if f.windings < 0 or f.max_iter < 0 or f.round_steps < 1 or f.row_length < 1 or f.init_size < 1:
         problems.append("[fit] windings and max_iter must be >= 0; round_steps, row_length and init_size >= 1")
     try:
-        _check_priors(s.priors)
+        s.priors.check()
     except SettingsError as err:
         problems.append(str(err))
     if problems:
@@ -148,8 +149,6 @@ def fit(
     f = s.fit
     cells = cells_of(trajectories, grid)
     em_key, svi_key = jax.random.split(key)
-    from bayes_cliff.maps.em import fit_em
-
     cmap = fit_em(
         cells, priors, em_key, max_iter=f.max_iter, tol=f.tol, windings=f.windings, row_length=f.row_length,
         bucket_slots=f.bucket_slots, init_size=f.init_size, lloyd_iters=f.lloyd_iters, round_steps=f.round_steps,
@@ -157,7 +156,7 @@ def fit(
     )
     if engine == "em":
         return cmap
-    try:
+    try:  # SVI needs optax; imported here so that the EM engine works without it
         from bayes_cliff.maps.svi import fit_svi
     except ImportError as err:
         raise SettingsError(f"the SVI engine is not installed (bayes_cliff.maps.svi: {err}); use engine='em'") from None
@@ -171,50 +170,3 @@ def fit(
         cells = cells.take(np.asarray(keep))
     return fit_svi(cells, init=cmap, priors=priors, key=svi_key, steps=f.svi_steps, num_draws=f.svi_draws,
                    guide=f.svi_guide, progress=progress)
-
-
-def score(cmap: CliffMap, trajectories, *, radius: float | None = None, min_speed: float = MIN_SPEED,
-          chunk: int = 65536) -> dict[str, float]:
-    """Mean log-likelihood of held-out observations under a map.
-
-    Held-out observations are the moving samples (speed >= ``min_speed`` [m/s]; the map models only those).
-    An observation is *covered* when a map location lies within ``radius`` [m] (default: the map's radius);
-    it is scored under the nearest such location's mixture. A posterior map scores the posterior predictive
-    (log of the density averaged over draws).
-
-    :returns: ``loglik_mean`` [nats per covered observation, density per (rad · m/s)], ``n_obs`` (covered
-        observations), ``covered_share`` (n_obs / moving observations), ``n_total`` (moving observations).
-    """
-    import jax.numpy as jnp
-    from jax.scipy.special import logsumexp
-    from scipy.spatial import cKDTree
-
-    from bayes_cliff.maps.cells import clean_observations
-
-    obs = trajectories.observations() if hasattr(trajectories, "observations") else trajectories
-    x, y, theta, rho = clean_observations(obs["x"], obs["y"], obs["heading"], obs["speed"], source="score")
-    moving = rho >= min_speed
-    x, y, theta, rho = x[moving], y[moving], theta[moving], rho[moving]
-    n_total = len(x)
-    radius = float(cmap.radius if radius is None else radius)
-    if n_total == 0 or cmap.n_locations == 0:
-        return {"loglik_mean": float("nan"), "n_obs": 0, "covered_share": 0.0, "n_total": n_total}
-    tree = cKDTree(np.asarray(cmap.centres, np.float64))
-    dist, idx = tree.query(np.stack([x, y], -1), k=1, distance_upper_bound=radius * (1 + 1e-9))
-    covered = np.isfinite(dist)
-    idx = idx[covered]
-    theta, rho = theta[covered], rho[covered]
-    draws = [cmap] if cmap.n_draws is None else [cmap.draw(i) for i in range(cmap.n_draws)]
-    total = 0.0
-    for lo in range(0, len(idx), chunk):
-        sl = slice(lo, lo + chunk)
-        lps = jnp.stack([d.log_prob(theta[sl], rho[sl], idx[sl]) for d in draws])
-        lp = logsumexp(lps, axis=0) - np.log(len(draws))
-        total += float(np.asarray(lp, np.float64).sum())
-    n_obs = int(covered.sum())
-    return {
-        "loglik_mean": total / n_obs if n_obs else float("nan"),
-        "n_obs": n_obs,
-        "covered_share": n_obs / n_total,
-        "n_total": n_total,
-    }

@@ -7,9 +7,10 @@ observations x_ci = (θ_ci [rad], ρ_ci [m/s]) (plate ``"observation"``), exactl
 * ``weights``        w_c ~ Dirichlet(α·1_K)                                   (C, K)
 * ``mu_theta_offset`` φ_ck ~ Uniform(−π, π), μθ_ck = θref_ck + φ_ck                (K, C)
   A rotation of the uniform law on the circle is uniform, so μθ is flat on the circle whatever the reference
-  heading θref is. With θref near the mode (EM's heading; :func:`bayes_cliff.maps.svi.fit_svi` and ``fit_nuts`` do
-  this) the posterior of φ sits near 0, far from the ends ±π, so there is no seam for NUTS or for a normal
-  guide in the unconstrained (logit) space, and the offset of a component without data is a proper uniform.
+  heading θref is. With θref near the mode (EM's heading; :func:`bayes_cliff.maps.svi.fit_svi` and
+  :func:`bayes_cliff.maps.nuts.fit_nuts` do this) the posterior of φ sits near 0, far from the ends ±π, so there
+  is no seam for NUTS or for a normal guide in the unconstrained (logit) space, and the offset of a component
+  without data is a proper uniform.
   (A 2-vector z ~ N(0, I₂) with μθ = atan2(z) was tried: a mean-field guide on z gives headings with heavy
   tails, kurtosis 10–2000, because the data say nothing about |z|.)
 * ``mu_rho``         μρ_ck ~ Normal(speed_mean, speed_sd) truncated to μρ > 0 [m/s]   (K, C)
@@ -39,28 +40,12 @@ import numpyro.distributions as dist
 from jax.scipy.special import gammaln, ndtr
 
 from bayes_cliff.angles import TWO_PI, wrap_pi, wrap_positive
+from bayes_cliff.compat import ensure_numpyro_submodules
 from bayes_cliff.maps.distributions import swgmm
 from bayes_cliff.maps.priors import Priors
 
-
-def _repair_numpyro_submodules() -> None:
-    """Re-attach numpyro submodules to their packages where a lazy import lost them.
-
-    ``arviz_base`` imports numpyro lazily (``lazy_loader``). When ``arviz`` is imported before ``numpyro``,
-    ``numpyro.distributions`` can end up without its ``distribution`` attribute, and ``numpyro.factor`` (used
-    by NUTS and SVI initialisation for every constrained site) raises AttributeError.
-    """
-    import sys
-
-    for name, module in list(sys.modules.items()):
-        if name.startswith("numpyro.") and module is not None:
-            parent, _, child = name.rpartition(".")
-            package = sys.modules.get(parent)
-            if package is not None and not hasattr(package, child):
-                setattr(package, child, module)
-
-
-_repair_numpyro_submodules()
+# arviz imported before numpyro loses numpyro.distributions' submodules (numpyro.factor fails): see compat
+ensure_numpyro_submodules()
 
 _LOG_2PI = float(np.log(TWO_PI))
 _MASKED_LOGW = -1e30  # log-weight of an unused slot: exp() is 0 and no inf − inf

@@ -17,6 +17,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from bayes_cliff.errors import SettingsError
+
 
 @dataclass(frozen=True)
 class Priors:
@@ -27,6 +29,18 @@ class Priors:
     cov_df: float = 5.0  #: ν, inverse-Wishart degrees of freedom (> 3 so that E[Σ] exists)
     theta_sd: float = 0.3  #: prior typical heading spread [rad]
     rho_sd: float = 0.2  #: prior typical speed spread [m/s]
+
+    def check(self) -> Priors:
+        """``self``, or :class:`~bayes_cliff.errors.SettingsError` naming the first value out of range."""
+        if self.n_components < 1:
+            raise SettingsError(f"[priors] n_components must be >= 1 (got {self.n_components})")
+        if not self.dirichlet_alpha > 0:
+            raise SettingsError(f"[priors] dirichlet_alpha must be > 0 (got {self.dirichlet_alpha})")
+        if not (self.speed_sd > 0 and self.theta_sd > 0 and self.rho_sd > 0):
+            raise SettingsError("[priors] speed_sd, theta_sd and rho_sd must be > 0")
+        if not self.cov_df > 3:
+            raise SettingsError(f"[priors] cov_df must be > 3 so that the prior mean of Σ exists (got {self.cov_df})")
+        return self
 
     def psi(self):
         """Inverse-Wishart scale matrix Ψ (2×2 nested list, (θ, ρ))."""

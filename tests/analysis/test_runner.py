@@ -6,12 +6,14 @@ import json
 import types
 import warnings
 
+import matplotlib.image
 import numpy as np
 import pandas as pd
 import pytest
 
 from analysis import runner as paper
 from analysis.runner import Cache, PaperSettings, StageRecord, StageResult, settings_hash
+from bayes_cliff.errors import DataWarning
 
 
 # ------------------------------------------------------------------------------------------------ cache
@@ -198,7 +200,7 @@ def tiny_synthetic_run(tmp_path_factory):
                                    horizon_sizes=(20,), uncertainty_sizes=(20,), synthetic_people=90,
                                    min_duration=30.0, horizon=10.0, horizons=(5.0, 10.0))
     with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
+        warnings.simplefilter("ignore", DataWarning)  # the stages let the repairs of the input through
         first = paper.run(settings, out, data_dir=out / "no-data-here", stages=["map_kl"], progress=False)
         second = paper.run(settings, out, data_dir=out / "no-data-here", stages=["map_kl"], progress=False)
     return out, first, second
@@ -212,6 +214,11 @@ def test_tiny_stage_end_to_end_on_synthetic(tiny_synthetic_run):
     assert rec2.misses == 0 and rec2.hits >= 1  # the rerun only reloads
     table = pd.read_csv(out / "tables" / "map_kl_summary.csv")
     assert table["kl_pq"].iloc[0] >= 0 and table["cells_both"].iloc[0] > 0
-    assert (out / "figures" / "map_kl.png").stat().st_size > 10_000
+    pixels = matplotlib.image.imread(out / "figures" / "map_kl.png")
+    assert pixels.shape[0] > 200 and pixels[..., :3].std() > 0.05  # drawn, not blank
+    grey = np.abs(pixels[..., 0] - pixels[..., 2]) < 0.01
+    warm = (pixels[..., 0] - pixels[..., 2]) > 0.3  # YlOrRd squares over the grey floor plan
+    assert grey.mean() > 0.2 and warm.sum() > 100
+    assert (out / "figures" / "map_kl.pdf").read_bytes().startswith(b"%PDF")
     text = first.report.read_text()
     assert "synthetic" in text and "![" in text

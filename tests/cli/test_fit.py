@@ -1,54 +1,21 @@
-"""`bayes-cliff fit` / `score` in-process, the fit() API, settings and the SVI wiring."""
+"""`bayes-cliff fit` in-process, the fit() API, settings and the SVI wiring (fixtures: tests/cli/conftest.py)."""
 
 from __future__ import annotations
 
-import json
 import sys
 
 import jax
 import numpy as np
-import pandas as pd
 import pytest
 
 from bayes_cliff.cli import main as cli
 from bayes_cliff.data.readers import read
 from bayes_cliff.errors import SettingsError
 from bayes_cliff.maps.cliffmap import CliffMap
-from bayes_cliff.maps.cliffmap import read as read_map
-from bayes_cliff.maps.fit import FitSettings, GridSettings, Settings, fit, score, settings
+from bayes_cliff.maps.fit import FitSettings, GridSettings, Settings, fit, settings
+from bayes_cliff.maps.io import read as read_map
 from bayes_cliff.maps.priors import Priors
-
-
-def _tracks(path, seed, n_people=24, standing=False):
-    """People walking along a 3 m wide corridor, half east (θ = 0) and half west (θ = π), 1 Hz."""
-    rng = np.random.default_rng(seed)
-    rows = []
-    for p in range(n_people):
-        east = p % 2 == 0
-        v = 0.0 if standing else rng.normal(1.2, 0.1)
-        y = rng.uniform(0.0, 3.0)
-        x0 = rng.uniform(0.0, 2.0) if east else rng.uniform(10.0, 12.0)
-        for i in range(10):
-            heading = (0.0 if east else np.pi) + rng.normal(0, 0.1)
-            x = x0 + (1 if east else -1) * v * i
-            rows.append((p, float(i), x, y + rng.normal(0, 0.05), v, np.mod(heading + np.pi, 2 * np.pi) - np.pi))
-    pd.DataFrame(rows, columns=["person_id", "t", "x", "y", "speed", "heading"]).to_csv(path, index=False)
-    return path
-
-
-@pytest.fixture(scope="module")
-def data(tmp_path_factory):
-    d = tmp_path_factory.mktemp("fitcli")
-    return {"train": _tracks(d / "train.csv", 0), "test": _tracks(d / "test.csv", 1), "dir": d}
-
-
-@pytest.fixture(scope="module")
-def fitted_csv(data):
-    out = data["dir"] / "map.csv"
-    rc = cli.main(["fit", "--data", str(data["train"]), "--format", "csv", "--out", str(out), "--seed", "3",
-                   "--quiet"])
-    assert rc == 0
-    return out
+from tests.cli.conftest import corridor_tracks
 
 
 def test_fit_writes_a_readable_map(fitted_csv):
@@ -75,39 +42,6 @@ def test_fit_is_deterministic_and_nc_matches(data, fitted_csv):
                                rtol=1e-5)
 
 
-def test_score_json(data, fitted_csv, capsys):
-    capsys.readouterr()
-    rc = cli.main(["score", "--map", str(fitted_csv), "--data", str(data["test"]), "--format", "csv", "--json"])
-    assert rc == 0
-    line = capsys.readouterr().out.strip().splitlines()
-    assert len(line) == 1
-    got = json.loads(line[0])
-    assert set(got) == {"loglik_mean", "n_obs", "covered_share"}
-    assert np.isfinite(got["loglik_mean"]) and got["loglik_mean"] > -3.0
-    assert got["n_obs"] > 100 and 0.8 < got["covered_share"] <= 1.0
-    assert cli.main(["score", "--map", str(fitted_csv), "--data", str(data["test"]), "--format", "csv"]) == 0
-    assert "nats per observation" in capsys.readouterr().out
-
-
-def test_score_api_matches_manual(data, fitted_csv):
-    cmap = read_map(fitted_csv)
-    te = read(str(data["test"]), "csv")
-    res = score(cmap, te)
-    obs = te.observations()
-    d = np.hypot(obs["x"][:, None] - np.asarray(cmap.centres[:, 0])[None], obs["y"][:, None]
-                 - np.asarray(cmap.centres[:, 1])[None])
-    idx = d.argmin(1)
-    ok = d.min(1) <= cmap.radius
-    lp = np.asarray(cmap.log_prob(obs["heading"][ok], obs["speed"][ok], idx[ok]))
-    assert res["n_obs"] == ok.sum() and res["n_total"] == len(d)
-    assert res["loglik_mean"] == pytest.approx(lp.mean(), rel=1e-5)
-    # far outside the map nothing is covered
-    far = {k: v.copy() for k, v in obs.items()}
-    far["x"] = far["x"] + 1000.0
-    out = score(cmap, far)
-    assert out["n_obs"] == 0 and out["covered_share"] == 0.0
-
-
 @pytest.mark.parametrize(
     "extra, message",
     [
@@ -124,7 +58,7 @@ def test_fit_bad_options(data, capsys, extra, message, monkeypatch, tmp_path):
 
 
 def test_fit_without_moving_people_is_an_error(tmp_path, capsys):
-    standing = _tracks(tmp_path / "standing.csv", 2, standing=True)
+    standing = corridor_tracks(tmp_path / "standing.csv", 2, standing=True)
     rc = cli.main(["fit", "--data", str(standing), "--format", "csv", "--out", str(tmp_path / "m.csv"), "--quiet"])
     err = capsys.readouterr().err
     assert rc == 2 and "no grid cell" in err

@@ -53,7 +53,7 @@ def test_table_and_warnings(info):
     (("--data", BAD / "text_cell.csv", "--format", "atc-1hz"), "text_cell.csv, row 5, column 3 (x): x is not a number"),
     (("--data", BAD / "empty.csv", "--format", "thor"), "empty.csv: empty file (0 bytes)"),
     (("--data", BAD / "nothing-*.csv", "--format", "thor"), "nothing-*.csv: no file matches this pattern"),
-    (("--data", FORMATS / "thor.csv", "--format", "thor3"), "unknown format 'thor3'; known formats: atc, atc-1hz"),
+    (("--data", FORMATS / "thor.csv", "--format", "thor3"), "--format: invalid choice: 'thor3' (choose from 'atc'"),
 ])
 def test_bad_input_one_line_exit_2(info, args, text):
     code, out, err = info(*args)
@@ -67,7 +67,7 @@ REAL = [  # (path, format, people, rows, tracks >= 60 s)
     ("atc/atc-1024-*_train.csv", "atc-1hz", 9_087, 374_669, 1_573),
     ("atc/atc-1024-*_test.csv", "atc-1hz", 1_299, 51_465, 212),
     ("thor1/exp-1-run-2.csv", "thor", 87, 2_180, 0),
-    ("thor_magni/A.csv", "thor-magni", 355, 33_520, 63),
+    ("thor_magni/A.csv", "thor-magni", 355, 33_518, 63),
 ]
 
 

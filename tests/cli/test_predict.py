@@ -7,6 +7,7 @@ import math
 import warnings
 
 import jax
+import matplotlib.image
 import numpy as np
 import pandas as pd
 import pytest
@@ -14,10 +15,14 @@ import pytest
 from bayes_cliff.cli import main as cli
 from bayes_cliff.data.trajectories import Trajectories
 from bayes_cliff.errors import DataWarning, SettingsError
-from bayes_cliff.evaluate.metrics import evaluate
-from bayes_cliff.maps.cliffmap import CliffMap, write_csv
-from bayes_cliff.predict.methods import PRESETS, predict, resolve_settings
+from bayes_cliff.evaluation.metrics import evaluate
+from bayes_cliff.maps.cliffmap import CliffMap
+from bayes_cliff.maps.io import write_csv
+from bayes_cliff.plot import COLORS
+from bayes_cliff.prediction.methods import predict
+from bayes_cliff.prediction.settings import PRESETS, resolve_settings
 from tests.conftest import need
+from tests.plot.conftest import has_colour
 
 # 2 people predicted x 4 samples x 8 steps: the shapes of tests/test_rollout.py, so the compilation is shared
 KW = dict(dt=1.0, horizon=7.0, samples=4, observe=3, beta=1.0, radius=1.0)
@@ -132,7 +137,9 @@ def test_cli_predict_evaluate(scene, tmp_path, capsys, only_our_commands):
     out = tmp_path / "pred.parquet"
     assert cli.main(["predict", "--map", str(tmp_path / "map.csv"), *data, "--out", str(out), *flags,
                      "--plot", str(tmp_path / "pred.png")]) == 0
-    assert out.is_file() and (tmp_path / "pred.png").stat().st_size > 1000
+    assert out.is_file()
+    pixels = matplotlib.image.imread(tmp_path / "pred.png")  # the figure shows the observed part and the samples
+    assert has_colour(pixels, COLORS["observed"]) and has_colour(pixels, COLORS["cliff"])
     assert "predicted 2 people x 4 samples x 8 steps" in capsys.readouterr().out
     metrics = tmp_path / "metrics.csv"
     assert cli.main(["evaluate", "--pred", str(out), *data, "--out", str(metrics), "--json"]) == 0
@@ -156,7 +163,7 @@ def test_cli_predict_evaluate(scene, tmp_path, capsys, only_our_commands):
 @pytest.mark.realdata
 def test_thor_reference_mode_matches_the_published_numbers(data_dir):
     from bayes_cliff.data.readers import read
-    from bayes_cliff.maps.cliffmap import read_csv
+    from bayes_cliff.maps.io import read_csv
 
     tr = read(str(need(data_dir / "thor1" / "exp-1-run-2.csv")), "thor")
     with warnings.catch_warnings():
@@ -177,9 +184,9 @@ def test_thor_reference_mode_matches_the_published_numbers(data_dir):
 
 
 def test_lstm_is_wired_through_predict(scene, monkeypatch):
-    """predict(method="lstm") selects the same people, then calls bayes_cliff.predict.lstm.load and .predict."""
-    from bayes_cliff.predict import lstm
-    from bayes_cliff.predict.predictions import Predictions
+    """predict(method="lstm") selects the same people, then calls bayes_cliff.prediction.lstm.load and .predict."""
+    from bayes_cliff.prediction import lstm
+    from bayes_cliff.prediction.predictions import Predictions
 
     calls = {}
 
@@ -201,8 +208,3 @@ def test_lstm_is_wired_through_predict(scene, monkeypatch):
         pred = predict("weights.lstm", tr, method="lstm", **{k: KW[k] for k in ("dt", "horizon", "observe")})
     assert calls == dict(model=("loaded", "weights.lstm"), ids=[1, 2], observe=3, horizon=7.0, dt=1.0)
     assert pred.method == "lstm" and pred.ds.attrs["n_standing"] == 1 and pred.ds.attrs["mode"] == "default"
-    from bayes_cliff.plot.predictions import COLOURS, plot_predictions
-
-    fig = plot_predictions(tr, lstm=pred, cvm=pred)
-    colours = {line.get_color() for line in fig.axes[0].lines}
-    assert {COLOURS["lstm"], COLOURS["cvm"], COLOURS["observed"], COLOURS["truth"]} <= colours

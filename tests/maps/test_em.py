@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 from bayes_cliff.errors import DataWarning, SettingsError
+from bayes_cliff.loops.em import fit_em_loop
 from bayes_cliff.maps.cells import gather_cells, pack_rows
 from bayes_cliff.maps.cliffmap import COV_FLOOR
 from bayes_cliff.maps.em import (
@@ -21,7 +22,6 @@ from bayes_cliff.maps.em import (
     SuffStats,
     add_stats,
     fit_em,
-    fit_em_loop,
     initial_params,
     log_prior,
     m_step,

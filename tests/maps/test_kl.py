@@ -84,17 +84,6 @@ def test_cells_covered_by_one_map_are_marked_not_dropped():
     assert ds.attrs["cells_both"] == 1
 
 
-def test_heatmap_draws(tmp_path):
-    import matplotlib.pyplot as plt
-
-    p = _single([[0, 0], [1, 0]], [[1.0, 1.0], [2.0, 1.0]], [S1, S1])
-    q = _single([[0, 0], [3, 0]], [[1.2, 1.0], [2.0, 1.0]], [S2, S1])
-    ax = kl.heatmap(kl.kl_divergence(p, q, jax.random.key(0), n_samples=100))
-    ax.figure.savefig(tmp_path / "kl.png")
-    plt.close(ax.figure)
-    assert (tmp_path / "kl.png").stat().st_size > 1000
-
-
 def test_too_few_samples_rejected():
     p = _single([[0, 0]], [[1.0, 1.0]], [S1])
     with pytest.raises(ValueError):

@@ -23,8 +23,9 @@ from bayes_cliff.maps.model import (
     site_values_to_params,
     swgmm_loglik,
 )
+from bayes_cliff.maps.posterior import init_values
 from bayes_cliff.maps.priors import Priors
-from bayes_cliff.maps.svi import init_values, make_buckets
+from bayes_cliff.maps.svi import make_buckets
 
 TWO_PI = 2 * np.pi
 

@@ -1,0 +1,257 @@
+"""CLiFF-LHMP rollouts as a NumPyro generative program (and CVM, the same program without a map).
+
+One particle is one (person, sample) pair. At each of ``n_steps`` steps of Δt [s], :func:`cliff_program`:
+
+1. finds the map locations whose squared distance to the current position is < ``radius_sq`` [m²] (the
+   reference code compares the *squared* distance with r_s, i.e. ``radius_sq = r_s``; the default mode uses the
+   true radius, ``radius_sq = r_s²``) through a :class:`~bayes_cliff.prediction.neighbours.GridIndex` (3×3 bins, padded
+   candidate lists; never a particles × locations matrix);
+2. if there is none, the rollout ends: ``alive`` turns False for good and the position stays frozen (never NaN);
+3. picks one location (``select="ratio"``: the highest observation ratio, ties as the reference code breaks
+   them; ``"nearest"``: the closest);
+4. samples a component, site ``"component"`` (Categorical by weight), then (θ_s, ρ_s), site ``"velocity"``
+   (MultivariateNormal of that component, θ wrapped into [0, 2π) afterwards, as the reference does);
+5. blends the heading: Δ = wrapped |θ_s − θ| in [0, π], λ = exp(−β Δ²), new θ = circular mean of θ_s (weight
+   λ) and θ (weight 1 − λ); speed per ``speed_rule`` (``"observed"``: unchanged, the reference);
+6. records (position before moving, new heading, alive) and moves by speed · Δt along the new heading.
+
+Both sites live in plate ``"particle"`` inside ``numpyro.contrib.control_flow.scan``, so a trace has
+``component`` (T, N) and ``velocity`` (T, N, 2); ``handlers.condition`` / ``substitute`` on them work as usual.
+Dead particles' sites are masked out of the log density (``handlers.mask``).
+
+Posterior-predictive rollouts: with a posterior :class:`~bayes_cliff.maps.cliffmap.CliffMap` (leading draw axis of
+size D) sample ``s`` of every person uses draw ``s mod D`` for the whole rollout (deterministic, spreads the
+samples evenly over the draws); a point map is one draw.
+
+Speed: the map is padded to recurring shapes (:func:`prepare_map`), so maps of similar size (a data-efficiency
+sweep, posterior draws, other radii) reuse one compilation; gathers are 1-D and fenced by optimization barriers,
+which XLA on CPU runs several times faster than row gathers it copies into every consumer.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import numpyro
+import numpyro.distributions as dist
+from numpyro import handlers
+from numpyro.contrib.control_flow import scan
+
+from bayes_cliff.angles import TWO_PI, wrap_positive
+from bayes_cliff.maps.cliffmap import CliffMap, repair_covariances
+from bayes_cliff.prediction.neighbours import GridIndex, bucket
+
+SELECT_RULES = ("ratio", "nearest")
+SPEED_RULES = ("observed", "sampled", "blend")
+
+
+# ------------------------------------------------------------------------------------------------ map for rollouts
+@dataclasses.dataclass(frozen=True)
+class RolloutMap:
+    """A CliffMap laid out for rollouts, padded to recurring shapes (maps of similar size share a compilation).
+
+    Rows from ``L`` (= ``index.n_locations``) on are padding; row ``L`` is the sentinel "no location" (one unit
+    component, never a neighbour).
+
+    Attributes:
+        centres: (L', 2) [m], L' ≥ L + 1. ratio: (L',) observation ratio.
+        weights: (D, L', K); means: (D, L', K, 2) (θ [rad], ρ [m/s]); scale_tril: (D, L', K, 2, 2) lower
+            Cholesky factors of the (θ, ρ) covariances.
+        index: the neighbour index (cell ≥ √radius_sq).
+        radius_sq: () neighbour threshold on the squared distance [m²].
+        select: location rule, one of :data:`SELECT_RULES` (static).
+    """
+
+    centres: jax.Array
+    ratio: jax.Array
+    weights: jax.Array
+    means: jax.Array
+    scale_tril: jax.Array
+    index: GridIndex
+    radius_sq: jax.Array
+    select: str
+
+    @property
+    def n_draws(self) -> int:
+        return int(self.weights.shape[0])
+
+
+jax.tree_util.register_dataclass(
+    RolloutMap,
+    data_fields=["centres", "ratio", "weights", "means", "scale_tril", "index", "radius_sq"],
+    meta_fields=["select"],
+)
+
+
+def prepare_map(cmap: CliffMap, radius_sq: float, select: str = "ratio", *, pad: bool = True) -> RolloutMap:
+    """Lay out ``cmap`` for rollouts with neighbours at squared distance < ``radius_sq`` [m²].
+
+    ``pad``: locations rounded up to a power of two (at least 512) and the index table likewise
+    (:meth:`GridIndex.build`), so that a sweep over maps compiles the rollout once per size class.
+    """
+    if select not in SELECT_RULES:
+        raise ValueError(f"select must be one of {SELECT_RULES}, got {select!r}")
+    if not (math.isfinite(radius_sq) and radius_sq > 0):
+        raise ValueError(f"radius_sq must be a positive number of m², got {radius_sq}")
+    weights, means, covs, mask = (np.asarray(a) for a in cmap.mixture_draws())  # (D, L, K, ...); a point map: D = 1
+    d, n_loc, k = weights.shape
+    weights = np.where(mask, weights, 0.0).astype(np.float64)
+    total = weights.sum(-1, keepdims=True)
+    weights = np.where(total > 0, weights / np.where(total > 0, total, 1.0), np.eye(k)[0])
+    covs = np.where(mask[..., None, None], np.asarray(covs, np.float64), np.eye(2))
+    covs, _ = repair_covariances(covs, floor=1e-14)
+    tril = np.linalg.cholesky(covs)
+    rows = bucket(n_loc + 1, 512) if pad else n_loc + 1
+    extra = rows - n_loc
+
+    def grow(a, fill, axis=1):
+        shape = list(a.shape)
+        shape[axis] = extra
+        return np.concatenate([a, np.broadcast_to(fill, shape)], axis=axis)
+
+    f32 = lambda a: jnp.asarray(a, jnp.float32)  # noqa: E731
+    return RolloutMap(
+        centres=f32(grow(np.asarray(cmap.centres, np.float64), 0.0, axis=0)),
+        ratio=f32(grow(np.asarray(cmap.observation_ratio, np.float64), 0.0, axis=0)),
+        weights=f32(grow(weights, np.eye(k)[0])),
+        means=f32(grow(np.asarray(means, np.float64), 0.0)),
+        scale_tril=f32(grow(tril, np.eye(2))),
+        index=GridIndex.build(np.asarray(cmap.centres), math.sqrt(radius_sq), pad=pad),
+        radius_sq=jnp.float32(radius_sq),
+        select=select,
+    )
+
+
+def select_location(rmap: RolloutMap, xy: jax.Array):
+    """Chosen location (N,) int32 (sentinel ``L`` when none) and ``found`` (N,) bool for positions (N, 2).
+
+    ``"ratio"`` follows the reference loop exactly: the first neighbour (in location order) with the largest
+    observation ratio; if that largest ratio is 0, the last neighbour (its ``not max_ratio`` test).
+    """
+    cand, valid, d2 = rmap.index.query(rmap.centres, xy, rmap.radius_sq)
+    found = valid.any(-1)
+    m = cand.shape[-1]
+    slot = jnp.arange(m)
+    if rmap.select == "nearest":
+        j = jnp.argmin(jnp.where(valid, d2, jnp.inf), axis=-1)
+    else:
+        r = jnp.where(valid, rmap.ratio[jnp.minimum(cand, rmap.ratio.shape[0] - 1)], -jnp.inf)
+        r = jax.lax.optimization_barrier(r)  # one gather, not one per consumer
+        top = r.max(-1)
+        first_max = jnp.argmax(r, axis=-1)
+        last_valid = jnp.max(jnp.where(valid, slot, -1), axis=-1)
+        j = jnp.where(top > 0, first_max, last_valid)
+    # one-hot pick instead of take_along_axis (a slow gather on CPU)
+    loc = jnp.sum(jnp.where(slot == j[..., None], cand, 0), axis=-1)
+    return jnp.where(found, loc, rmap.index.n_locations), found
+
+
+def blend_heading(theta, theta_s, beta):
+    """Circular mean of θ_s (weight λ) and θ (weight 1 − λ), λ = exp(−β Δ²); returns (new θ in [0, 2π), λ).
+
+    Written as θ rotated by ``atan2(λ sin d, (1 − λ) + λ cos d)``, d = θ_s − θ, which is the same circular
+    mean but gives exactly θ when λ = 0 (β → ∞: CVM).
+    """
+    d = theta_s - theta
+    delta = jnp.abs(jnp.arctan2(jnp.sin(d), jnp.cos(d)))
+    d2 = delta * delta
+    lam = jnp.where(d2 > 0, jnp.exp(-beta * jnp.where(d2 > 0, d2, 1.0)), 1.0)
+    rot = jnp.arctan2(lam * jnp.sin(d), (1.0 - lam) + lam * jnp.cos(d))
+    out = wrap_positive(theta + rot)
+    return jnp.where((out >= TWO_PI) | (out <= 0), 0.0, out), lam
+
+
+# ------------------------------------------------------------------------------------------------ the program
+def _rows(a, row):
+    """``a`` (D, L', K) at flat (draw, location) rows (N,) -> (N, K), by 1-D gathers (fast on CPU)."""
+    k = a.shape[-1]
+    return jax.lax.optimization_barrier(a.reshape(-1)[row[:, None] * k + jnp.arange(k)])
+
+
+def _component(rmap: RolloutMap, row, comp):
+    """Mean (N, 2) and Cholesky factor (N, 2, 2) of component ``comp`` at flat rows ``row``, by 1-D gathers."""
+    k = rmap.weights.shape[-1]
+    flat = row * k + comp
+    mean = jnp.stack([rmap.means[..., i].reshape(-1)[flat] for i in range(2)], -1)
+    tril = rmap.scale_tril.reshape(-1, 4)
+    l00, l10, l11 = (tril[:, i][flat] for i in (0, 2, 3))
+    zero = jnp.zeros_like(l00)
+    tril = jnp.stack([jnp.stack([l00, zero], -1), jnp.stack([l10, l11], -1)], -2)
+    return jax.lax.optimization_barrier((mean, tril))
+
+
+def cliff_program(xy0, speed0, heading0, draw, rmap: RolloutMap | None, *, n_steps: int, dt, beta,
+                  speed_rule: str = "observed"):
+    """The generative program for N particles; ``rmap=None`` gives CVM (no sites).
+
+    Args:
+        xy0: (N, 2) start positions [m]; speed0: (N,) [m/s]; heading0: (N,) [rad]; draw: (N,) int32 posterior
+            draw of each particle (0 for a point map).
+        n_steps: recorded states per rollout (static); dt: step [s]; beta: heading-blend sharpness [1/rad²].
+
+    Returns ``(xy (T, N, 2) [m], heading (T, N) [rad], alive (T, N) bool)``; state 0 is the start position.
+    """
+    n = xy0.shape[0]
+    heading0 = wrap_positive(heading0)
+    # float32 mod of a tiny negative angle rounds up to 2π, and of a negative denormal returns it (XLA compares
+    # denormals as 0, so "< 0" misses it; "<= 0" catches it and leaves 0 as it is)
+    heading0 = jnp.where((heading0 >= TWO_PI) | (heading0 <= 0), 0.0, heading0)
+
+    def step(carry, _):
+        pos, last, heading, speed, alive = carry
+        if rmap is None:
+            alive_now, new_heading, new_speed = alive, heading, speed
+        else:
+            with numpyro.plate("particle", n):
+                loc, found = select_location(rmap, pos)
+                alive_now = alive & found
+                row = draw * rmap.weights.shape[1] + loc  # flat (draw, location) row
+                with handlers.mask(mask=alive_now):
+                    comp = numpyro.sample("component", dist.Categorical(probs=_rows(rmap.weights, row)))
+                    mean, tril = _component(rmap, row, comp)
+                    v = numpyro.sample("velocity", dist.MultivariateNormal(mean, scale_tril=tril))
+            theta_s = wrap_positive(v[:, 0])
+            blended, lam = blend_heading(heading, theta_s, beta)
+            new_heading = jnp.where(alive_now, blended, heading)
+            if speed_rule == "sampled":
+                rho = jnp.maximum(v[:, 1], 0.0)
+            elif speed_rule == "blend":
+                rho = lam * jnp.maximum(v[:, 1], 0.0) + (1.0 - lam) * speed
+            else:
+                rho = speed
+            new_speed = jnp.where(alive_now, rho, speed)
+        rec = jnp.where(alive_now[:, None], pos, last)
+        move = new_speed[:, None] * jnp.stack([jnp.cos(new_heading), jnp.sin(new_heading)], -1) * dt
+        nxt = jnp.where(alive_now[:, None], pos + move, pos)
+        return (nxt, rec, new_heading, new_speed, alive_now), (rec, new_heading, alive_now)
+
+    init = (xy0, xy0, heading0, speed0, jnp.ones(n, bool))
+    _, (xy, heading, alive) = scan(step, init, None, length=n_steps)
+    numpyro.deterministic("xy", xy)
+    numpyro.deterministic("alive", alive)
+    return xy, heading, alive
+
+
+@functools.partial(jax.jit, static_argnames=("n_steps", "samples", "speed_rule"))
+def rollout(key, xy0, speed0, heading0, rmap: RolloutMap | None, *, n_steps: int, samples: int, dt, beta,
+            speed_rule: str = "observed"):
+    """Batched rollouts of P people × ``samples`` in one jitted call.
+
+    Args:
+        key: ``jax.random`` key; xy0 (P, 2) [m], speed0 (P,) [m/s], heading0 (P,) [rad]: start states.
+        rmap: :func:`prepare_map` output, or ``None`` for CVM.
+    Returns ``dict(x, y (P, S, T) [m], heading (P, S, T) [rad], alive (P, S, T) bool)``.
+    """
+    p = xy0.shape[0]
+    rep = lambda a: jnp.repeat(jnp.asarray(a, jnp.float32), samples, axis=0)  # noqa: E731
+    d = 1 if rmap is None else rmap.n_draws
+    draw = jnp.tile(jnp.arange(samples, dtype=jnp.int32) % d, p)
+    prog = functools.partial(cliff_program, n_steps=n_steps, dt=dt, beta=beta, speed_rule=speed_rule)
+    xy, heading, alive = handlers.seed(prog, key)(rep(xy0), rep(speed0), rep(heading0), draw, rmap)
+    shape = lambda a: jnp.moveaxis(a, 0, -1).reshape(p, samples, n_steps)  # noqa: E731
+    return {"x": shape(xy[..., 0]), "y": shape(xy[..., 1]), "heading": shape(heading), "alive": shape(alive)}

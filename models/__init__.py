@@ -1,0 +1,1 @@
+"""The named model configurations (``*.toml``), shipped as ``bayes_cliff.models``; see :mod:`bayes_cliff.config`."""

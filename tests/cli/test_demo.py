@@ -1,0 +1,31 @@
+"""`bayes-cliff demo`: its options (shared --out/--seed) and checks; the full run: tests/test_determinism.py."""
+
+from __future__ import annotations
+
+import argparse
+
+from bayes_cliff.cli import demo
+from bayes_cliff.cli import main as cli
+
+
+def test_options():
+    parser = argparse.ArgumentParser()
+    demo.add_arguments(parser)
+    args = parser.parse_args([])
+    assert (args.out, args.people, args.seed, args.no_lstm) == ("demo", 500, 0, False)
+    assert demo.HORIZONS[-1] == demo.PREDICT["horizon"]
+
+
+def test_too_few_people_is_one_line(tmp_path, capsys):
+    assert cli.main(["demo", "--people", "5", "--out", str(tmp_path / "d")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err[-1] == ("bayes-cliff demo: error: --people must be at least 20 (the demo splits them into training and "
+                       "test people)")
+    assert not (tmp_path / "d").exists()
+
+
+def test_stages_are_timed_and_announced(capsys):
+    stage = demo._Stages()
+    with stage("one"):
+        pass
+    assert capsys.readouterr().out == "[demo] one ...\n" and stage.seconds["one"] >= 0
