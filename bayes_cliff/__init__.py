@@ -20,6 +20,7 @@ __version__ = "0.1.0"
 #: public name -> (module, attribute or None for the module itself)
 _EXPORTS = {
     "read": ("data.readers", "read"),
+    "RepairPolicy": ("data.readers", "RepairPolicy"),
     "read_background": ("data.background", "read_background"),
     "Trajectories": ("data.trajectories", "Trajectories"),
     "CliffMap": ("maps.cliffmap", "CliffMap"),

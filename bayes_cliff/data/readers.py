@@ -1,4 +1,4 @@
-"""Read tracking datasets into :class:`~bayes_cliff.data.trajectories.Trajectories`, and background images.
+"""Read tracking datasets into :class:`~bayes_cliff.data.trajectories.Trajectories` (backgrounds: :mod:`.background`).
 
 ``read(path_or_glob, format)``: ``format`` is one of :data:`FORMATS`. A glob reads every matching file (in sorted
 order) as one dataset. Person ids across files:
@@ -9,35 +9,56 @@ order) as one dataset. Person ids across files:
 - ``thor``, ``eth-ucy``: ids belong to one recording; if an id occurs in several files, file k (0-based, sorted
   order) adds ``k * 10**d`` to its ids, d = digits of the largest id (a DataWarning says so).
 - ``thor-magni``: helmet ids are reused across runs, so each run of a helmet becomes one person with a fresh id
-  1, 2, ... (numbered by start time, continuing across files). A run ends where the helmet's time jumps by more
-  than :data:`MAGNI_MAX_GAP_S` or steps by less than half the file's median step (runs are joined back to back
-  0.01 s apart, with the helmet elsewhere: no real 0.4 s-sampled step is that short).
+  1, 2, ... (numbered by start time, then helmet label, continuing across files). A run ends where the helmet's
+  time jumps by more than ``magni_max_gap_s`` (1 s) or steps by less than ``magni_min_step_fraction`` (half) of
+  the file's median step (runs are joined back to back 0.01 s apart, with the helmet elsewhere: no real 0.4
+  s-sampled step is that short). ``magni_min_step_fraction=0`` turns the second rule off: with the position-jump
+  repair off too (``repair=RepairPolicy(glitch_speed=math.inf)``) that gives the 320 runs of the data README's
+  simpler rule on ``thor_magni/A.csv`` (the 35 extra cuts are back-to-back run joins; the jump repair alone
+  splits 33 of them).
+- ``eth-ucy``: frame numbers are divided by ``eth_ucy_fps`` (25 frames per second; frames step by 10 = 0.4 s).
 
 Velocity: ``atc``, ``atc-1hz``, ``thor`` and a ``csv`` with ``speed`` and ``heading`` columns keep the file's
 values; ``thor-magni``, ``eth-ucy`` and a ``csv`` without them use forward differences
 (:func:`~bayes_cliff.data.trajectories.finite_difference_velocity`; THÖR-MAGNI's own ``x_speed``/``y_speed`` are
 *backward* differences, 0 at each run's first row, so they are not used). A one-point track has no finite
-difference and is dropped (DataWarning); with velocities from the file it is a valid observation and is kept.
-Rows repeating a person's timestamp are dropped (DataWarning). Anything else that is wrong raises a one-line
-:class:`~bayes_cliff.errors.InputError` naming the file, the physical line and the column.
+difference and is dropped (DataWarning); with velocities from the file it is a valid observation and is kept
+(unless its speed or heading is a glitch: then there is nothing to recompute it from, and it is dropped).
+
+Repairs (:class:`RepairPolicy`, the table in ``docs/data-repair.md``), each counted in one DataWarning per kind
+that names the first rows by their line in the file:
+
+- rows out of time order for their person are sorted (stably, by person and time);
+- a row repeating a person's timestamp is dropped, the first in file order kept (exact repeats and repeats with
+  other values are counted apart);
+- a speed the file gives that is negative or above ``glitch_speed``, or a heading outside +-2 pi, is recomputed
+  from positions (a one-row track with such a value is dropped);
+- a position jump (a step faster than ``glitch_speed`` plus ``jump_tolerance`` of noise) cuts a track: pieces of
+  at most ``max_excursion_rows`` rows that it cuts off are dropped (the track is joined again where it returns;
+  the velocities next to the dropped rows are recomputed); where the jump persists the track is split and the
+  part after it gets a new person id.
+
+What is too much to be isolated glitches (a median speed above ``max_median_speed``, positions beyond
+``max_position``, one kind of glitch in more than ``max_glitch_share`` of a file's rows) and anything else that is
+wrong raises a one-line :class:`~bayes_cliff.errors.InputError` naming the file, the physical line and the column.
 """
 
 from __future__ import annotations
 
 import io
+import math
 import os
-import re
 import warnings
+from collections import Counter
 from dataclasses import dataclass
 from glob import glob
 from pathlib import Path
-from typing import NamedTuple
 
 import numpy as np
 import pandas as pd
 
 from bayes_cliff.angles import TWO_PI, wrap_pi
-from bayes_cliff.data.trajectories import COLUMNS, Trajectories, finite_difference_velocity
+from bayes_cliff.data.trajectories import COLUMNS, Trajectories, finite_difference_velocity, repair_jumps
 from bayes_cliff.errors import DataWarning, InputError, SettingsError
 
 #: format name -> what the file holds
@@ -51,21 +72,52 @@ FORMATS: dict[str, str] = {
     "csv": "header with person_id, t [s], x, y [m] and optionally speed [m/s], heading [rad]",
 }
 
-#: THÖR-MAGNI: a helmet's track is split where its time jumps by more than this [s]
-MAGNI_MAX_GAP_S = 1.0
-#: THÖR-MAGNI: ... and where it steps by less than this fraction of the file's median step (0 turns it off and
-#: gives the 320 runs of the data README's simpler rule; the 35 extra cuts are back-to-back run joins)
-MAGNI_MIN_STEP_FRACTION = 0.5
-#: ETH/UCY frames per second (frames step by 10 = 0.4 s)
-ETH_UCY_FPS = 25.0
-#: a median speed above this [m/s] means the positions are not in metres
-_MAX_MEDIAN_SPEED = 20.0
-#: positions beyond this [m] mean the file is not in metres (not checked for ``csv``: it may be in map coordinates)
-_MAX_POSITION = 5000.0
-#: a speed the file gives above this [m/s] is not a person walking (a corrupt cell, or another unit)
-MAX_SPEED = 50.0
-#: a heading the file gives outside [-this, this] [rad] is not radians (degrees?)
-_MAX_ABS_HEADING = TWO_PI + 1e-6
+
+@dataclass(frozen=True)
+class RepairPolicy:
+    """What :func:`read` repairs, drops or refuses: every threshold of ``docs/data-repair.md``.
+
+    glitch_speed [m/s]: faster than a person walks or runs in these scenes. A speed the file gives that is above
+        it (or negative) is a glitch of that row: speed and heading are recomputed from positions. A step between
+        consecutive positions of a person longer than ``glitch_speed * dt + jump_tolerance`` is a position jump.
+        ``math.inf`` turns both off (negative speeds are still glitches).
+    jump_tolerance [m]: position noise allowed on top of ``glitch_speed * dt`` (short steps at 30 Hz or at a
+        track's last, shorter step are not jumps).
+    max_excursion_rows: a piece of a track of at most this many rows cut off by jumps is dropped (an excursion
+        that returns, or a track's first or last rows beyond a jump); longer pieces become tracks of their own.
+    max_glitch_share: more than this share of a file's rows (and more than one row) with the same kind of glitch
+        (speed, heading, position jumps, repeated timestamps with other values) is not isolated glitches but a
+        column in another unit, or ids that do not name one person: InputError.
+    max_median_speed [m/s]: a file whose median speed (given, or between positions) is above this is not in metres
+        and seconds: InputError.
+    max_position [m]: a position farther from the origin than this (not checked for ``csv``, which may be in map
+        coordinates) means the file is not in metres: InputError.
+    max_abs_heading [rad]: headings the file gives outside +-this (1e-6 allowed for rounding) are glitches; in
+        more than ``max_glitch_share`` of the rows the column is in degrees: InputError.
+    """
+
+    glitch_speed: float = 10.0
+    jump_tolerance: float = 0.5
+    max_excursion_rows: int = 3
+    max_glitch_share: float = 0.05
+    max_median_speed: float = 20.0
+    max_position: float = 5000.0
+    max_abs_heading: float = TWO_PI
+
+    def __post_init__(self):
+        checks = {
+            "glitch_speed > 0": self.glitch_speed > 0,
+            "jump_tolerance >= 0 (finite)": 0 <= self.jump_tolerance < math.inf,
+            "max_excursion_rows a whole number >= 1": isinstance(self.max_excursion_rows, int | np.integer)
+            and not isinstance(self.max_excursion_rows, bool) and self.max_excursion_rows >= 1,
+            "0 <= max_glitch_share <= 1": 0 <= self.max_glitch_share <= 1,
+            "max_median_speed > 0": self.max_median_speed > 0,
+            "max_position > 0": self.max_position > 0,
+            "max_abs_heading >= pi": self.max_abs_heading >= math.pi,
+        }
+        bad = [rule for rule, ok in checks.items() if not ok]
+        if bad:
+            raise SettingsError(f"RepairPolicy: need {'; '.join(bad)} (got {self})")
 
 
 @dataclass(frozen=True)
@@ -243,13 +295,13 @@ class _Table:
         return v.astype(np.int64)
 
     def labels_of(self, column: str) -> np.ndarray:
-        """Text ids (e.g. ``Helmet_3``) as integer codes in order of first appearance."""
+        """Text ids (e.g. ``Helmet_3``) as integer codes in sorted order of the labels (not of the rows)."""
         s = self.df[column]
         bad = s.isna().to_numpy()
         if bad.any():
             i = int(np.argmax(bad))
             raise self.error(f"{column} is empty", i, column)
-        return pd.factorize(s.astype(str).str.strip())[0].astype(np.int64)
+        return pd.factorize(s.astype(str).str.strip(), sort=True)[0].astype(np.int64)
 
 
 def _arrow_error():
@@ -262,8 +314,13 @@ def _arrow_error():
 
 
 # -- one file -------------------------------------------------------------------------------------------------------
-def _read_file(path: Path, fmt: str) -> tuple[dict[str, np.ndarray], _Table]:
-    """Columns id (int64; codes for text ids), t, x, y (and speed, heading) of one file, checked."""
+def _read_file(path: Path, fmt: str, eth_ucy_fps: float, policy: RepairPolicy, notes: _Notes,
+               k: int) -> tuple[dict[str, np.ndarray], _Table]:
+    """Columns of one file (file ``k`` of the read), checked, sorted by (id, t), repeated timestamps dropped.
+
+    id (int64; codes for text ids), t, x, y (and speed, heading, and the masks bad_speed, bad_heading of the
+    glitches to recompute), src (= k) and row (the data row in the file, for messages).
+    """
     spec = _SPECS[fmt]
     tab = _Table(path, fmt, spec)
     use = dict(spec.use)
@@ -275,26 +332,27 @@ def _read_file(path: Path, fmt: str) -> tuple[dict[str, np.ndarray], _Table]:
                              row=tab.line(-1), column=have[0])
         if have:
             use.update(speed="speed", heading="heading")
+    tab.use = use
     cols = {"id": tab.labels_of(use["id"]) if spec.ids == "runs" else tab.ids(use["id"])}
     for c in ("t", "x", "y", "speed", "heading"):
         if c in use:
             cols[c] = tab.numbers(use[c])
+    tab.df = None  # parsed: free the table
     if fmt == "eth-ucy":
-        cols["t"] = cols["t"] / ETH_UCY_FPS
+        cols["t"] = cols["t"] / eth_ucy_fps
     if spec.scale != 1.0:
         for c in ("x", "y", "speed"):
             cols[c] = cols[c] * spec.scale
-    _check_units(tab, fmt, cols, use)
-    _check_velocity(tab, cols, use)
-    keep = _check_time_order(tab, cols, use["t"], use["id"])
-    if not keep.all():
-        cols = {c: v[keep] for c, v in cols.items()}
-    if spec.ids == "runs":
-        cols["id"] = _runs(cols["id"], cols["t"])
-    return cols, tab
+    _check_units(tab, fmt, cols, use, policy)
+    if "speed" in cols:
+        cols["bad_speed"], cols["bad_heading"] = _velocity_glitches(tab, cols, use, policy, notes, k)
+    cols["src"] = np.full(len(cols["t"]), k, np.int64)
+    cols["row"] = np.arange(len(cols["t"]))
+    cols = _sort(cols, notes)
+    return _drop_repeats(cols, {k: tab}, notes, policy), tab
 
 
-def _check_units(tab: _Table, fmt: str, cols: dict[str, np.ndarray], use: dict[str, str]):
+def _check_units(tab: _Table, fmt: str, cols: dict[str, np.ndarray], use: dict[str, str], policy: RepairPolicy):
     """InputError when positions and speeds are obviously not metres."""
     x, y = cols["x"], cols["y"]
     if "speed" in cols:
@@ -314,62 +372,109 @@ def _check_units(tab: _Table, fmt: str, cols: dict[str, np.ndarray], use: dict[s
             raise tab.error(f"positions only up to {biggest:.3g} m and a median speed of {median:.2g} m/s after "
                             "converting from millimetres: is this file in metres? try --format atc-1hz", i, column)
         return
-    if median > _MAX_MEDIAN_SPEED or (fmt != "csv" and biggest > _MAX_POSITION):
-        hint = "try --format atc" if fmt == "atc-1hz" else f"format {fmt} expects metres"
+    hint = "try --format atc" if fmt == "atc-1hz" else f"format {fmt} expects metres"
+    far = fmt != "csv" and biggest > policy.max_position
+    if "speed" in cols and median > policy.max_median_speed and not far:  # positions fine: the speed column
+        i = int(np.argmax(cols["speed"] > policy.max_median_speed))
+        raise tab.error(f"median speed {median:.4g} m/s (above max_median_speed {policy.max_median_speed:g} m/s) "
+                        f"with positions up to {biggest:.0f} m: is the speed column in another unit (cm/s, mm/s)? "
+                        f"it must be m/s; {hint}", i, use["speed"])
+    if median > policy.max_median_speed or far:
         raise tab.error(f"positions up to {biggest:.0f} m, median speed {median:.0f} m/s: is this file in "
                         f"millimetres? {hint}", i, column)
 
 
-def _check_velocity(tab: _Table, cols: dict[str, np.ndarray], use: dict[str, str]):
-    """InputError at the first speed the file gives that is negative or absurd, or heading that is not radians."""
-    if "speed" in cols:
-        speed = cols["speed"]
-        bad = (speed < 0) | (speed > MAX_SPEED)
-        if bad.any():
-            i = int(np.argmax(bad))
-            what = "negative" if speed[i] < 0 else f"above {MAX_SPEED:g} m/s, not a walking speed"
-            raise tab.error(f"speed {speed[i]:.6g} m/s is {what} (the speed column must be m/s >= 0)", i, use["speed"])
-    if "heading" in cols:
-        heading = cols["heading"]
-        bad = np.abs(heading) > _MAX_ABS_HEADING
-        if bad.any():
-            i = int(np.argmax(bad))
-            raise tab.error(f"heading {heading[i]:.6g} is outside [-2pi, 2pi] rad: is this column in degrees? "
-                            "headings must be radians", i, use["heading"])
+def _too_many(policy: RepairPolicy, count, rows):
+    """More glitches of one kind than isolated ones can be: over ``max_glitch_share`` of the rows and over one."""
+    return (count > 1) & (count > policy.max_glitch_share * rows)
 
 
-def _check_time_order(tab: _Table, cols: dict[str, np.ndarray], t_col: str, id_col: str) -> np.ndarray:
-    """InputError if a person's time goes backwards (file order); mask dropping repeated timestamps."""
+def _velocity_glitches(tab: _Table, cols: dict[str, np.ndarray], use: dict[str, str], policy: RepairPolicy,
+                       notes: _Notes, k: int) -> tuple[np.ndarray, np.ndarray]:
+    """Masks of the speeds and headings the file gives that are glitches (recomputed later from positions).
+
+    InputError at the first one when there are too many to be isolated glitches (another unit, degrees).
+    """
+    speed, heading = cols["speed"], cols["heading"]
+    n = len(speed)
+    bad_speed = (speed < 0) | (speed > policy.glitch_speed)
+    bad_heading = np.abs(heading) > policy.max_abs_heading + 1e-6
+    for bad, column in ((bad_speed, use["speed"]), (bad_heading, use["heading"])):
+        count = int(bad.sum())
+        if not _too_many(policy, count, n):
+            continue
+        i = int(np.argmax(bad))
+        share = f"{count} of {n} rows ({count / n:.0%}; isolated glitches are at most max_glitch_share " \
+                f"{policy.max_glitch_share:.0%})"
+        if bad is bad_speed:
+            what = "negative" if speed[i] < 0 else f"above glitch_speed {policy.glitch_speed:g} m/s"
+            raise tab.error(f"speed {speed[i]:.6g} m/s is {what}, like {share}: is this column in another unit? "
+                            "(the speed column must be m/s >= 0)", i, column)
+        raise tab.error(f"heading {heading[i]:.6g} is outside {_heading_range(policy)} rad, like {share}: is this "
+                        "column in degrees? headings must be radians", i, column)
+    notes.add("speed", k, np.flatnonzero(bad_speed))
+    notes.add("heading", k, np.flatnonzero(bad_heading))
+    return bad_speed, bad_heading
+
+
+def _heading_range(policy: RepairPolicy) -> str:
+    return "[-2pi, 2pi]" if policy.max_abs_heading == TWO_PI else f"[-{policy.max_abs_heading:g}, " \
+                                                                   f"{policy.max_abs_heading:g}]"
+
+
+def _sort(cols: dict[str, np.ndarray], notes: _Notes) -> dict[str, np.ndarray]:
+    """Rows sorted stably by (id, t); rows whose time is before their person's previous row in the file counted."""
     pid, t = cols["id"], cols["t"]
-    order = np.argsort(pid, kind="stable")
-    same = pid[order][1:] == pid[order][:-1]
-    dt = np.diff(t[order])
-    back = same & (dt < 0)
+    by_person = np.argsort(pid, kind="stable")
+    back = (pid[by_person][1:] == pid[by_person][:-1]) & (np.diff(t[by_person]) < 0)
     if back.any():
-        rows = order[1:][back]
-        k = int(np.argmin(rows))
-        i, prev = int(rows[k]), int(order[np.flatnonzero(back)[k]])
-        who = tab.df[id_col].iloc[i]
-        who = int(who) if isinstance(who, float) and who.is_integer() else who
-        raise tab.error(f"time goes backwards for person {who}: {t[i]:.10g} s after "
-                        f"{t[prev]:.10g} s on line {tab.line(prev)}", i, t_col)
-    keep = np.ones(len(t), bool)
-    dup = same & (dt == 0)
-    if dup.any():
-        keep[order[1:][dup]] = False
-        warnings.warn(f"{tab.path}: dropped {int(dup.sum())} row(s) repeating a person's timestamp", DataWarning,
-                      stacklevel=4)
-    return keep
+        rows = by_person[1:][back]
+        notes.add("order", cols["src"][rows], cols["row"][rows])
+    order = np.lexsort((t, pid))
+    return {c: v[order] for c, v in cols.items()}
 
 
-def _runs(code: np.ndarray, t: np.ndarray) -> np.ndarray:
-    """THÖR-MAGNI: run number 0, 1, ... (by start time) of every row of a helmet's time series."""
+def _drop_repeats(cols: dict[str, np.ndarray], tabs: dict[int, _Table], notes: _Notes,
+                  policy: RepairPolicy) -> dict[str, np.ndarray]:
+    """Rows (sorted) repeating a person's timestamp dropped: the first in file order is kept.
+
+    Exact repeats and repeats with other positions or velocities are counted apart; InputError when a file has
+    too many of the second kind (ids that do not name one person each).
+    """
+    pid, t = cols["id"], cols["t"]
+    rep = np.r_[False, (pid[1:] == pid[:-1]) & (np.diff(t) == 0)]
+    if not rep.any():
+        return cols
+    first = np.maximum.accumulate(np.where(rep, 0, np.arange(len(t))))
+    values = [c for c in ("x", "y", "speed", "heading") if c in cols]
+    same = np.logical_and.reduce([cols[c] == cols[c][first] for c in values])
+    src, row = cols["src"], cols["row"]
+    conflict = rep & ~same
+    per_file = np.bincount(src[conflict], minlength=max(tabs) + 1)
+    too_many = _too_many(policy, per_file, np.bincount(src, minlength=max(tabs) + 1))
+    if too_many.any():
+        i = int(np.flatnonzero(conflict & too_many[src])[0])
+        tab, count = tabs[src[i]], int(per_file[src[i]])
+        raise tab.error(f"{count} rows repeat a person's timestamp with other positions or velocities (the first "
+                        f"at {t[i]:.10g} s); isolated ones are at most max_glitch_share {policy.max_glitch_share:.0%} "
+                        f"of the rows: does this id name one person?", int(row[i]), tab.use["id"])
+    notes.add("repeat", src[rep & same], row[rep & same])
+    notes.add("conflict", src[conflict], row[conflict])
+    return {c: v[~rep] for c, v in cols.items()}
+
+
+def _runs(code: np.ndarray, t: np.ndarray, max_gap_s: float, min_step_fraction: float) -> np.ndarray:
+    """THÖR-MAGNI: run number 0, 1, ... (by start time) of every row of a helmet's time series.
+
+    A run ends where the helmet's time jumps by more than ``max_gap_s`` [s] or steps by less than
+    ``min_step_fraction`` of the median step (over all helmets of the file).
+    """
     order = np.lexsort((t, code))
     c, ts = code[order], t[order]
     same = c[1:] == c[:-1]
     dt = np.diff(ts)
     step = float(np.median(dt[same])) if same.any() else 0.0
-    start = np.r_[True, ~same | (dt > MAGNI_MAX_GAP_S) | (dt < MAGNI_MIN_STEP_FRACTION * step)]
+    start = np.r_[True, ~same | (dt > max_gap_s) | (dt < min_step_fraction * step)]
     run = np.cumsum(start) - 1
     first = np.flatnonzero(start)
     by_time = np.lexsort((c[first], ts[first]))  # runs ordered by start time, then helmet
@@ -380,38 +485,188 @@ def _runs(code: np.ndarray, t: np.ndarray) -> np.ndarray:
     return out
 
 
+# -- repairs of the whole dataset -----------------------------------------------------------------------------------
+def _repair_jumps(cols: dict[str, np.ndarray], tabs: dict[int, _Table], notes: _Notes,
+                  policy: RepairPolicy) -> dict[str, np.ndarray]:
+    """Position jumps (rows sorted by id, t): short excursions dropped, tracks split where a jump persists.
+
+    Adds ``near_drop``: rows next to a dropped row of the same track (their velocity is recomputed).
+    InputError when a file has too many jumps to be glitches (ids that switch people, another unit).
+    """
+    pid, src, row = cols["id"], cols["src"], cols["row"]
+    fix = repair_jumps(pid, cols["t"], cols["x"], cols["y"], max_speed=policy.glitch_speed,
+                       tolerance=policy.jump_tolerance, max_rows=policy.max_excursion_rows,
+                       first_new_id=int(pid.max()) + 1 if len(pid) else 0)
+    if not len(fix.jumps):
+        return cols
+    per_file = np.bincount(src[fix.jumps], minlength=max(tabs) + 1)
+    too_many = _too_many(policy, per_file, np.bincount(src, minlength=max(tabs) + 1))
+    if too_many.any():
+        i = int(fix.jumps[too_many[src[fix.jumps]]][0])
+        tab, count = tabs[src[i]], int(per_file[src[i]])
+        step = float(np.hypot(cols["x"][i] - cols["x"][i - 1], cols["y"][i] - cols["y"][i - 1]))
+        raise tab.error(f"position jumps {step:.4g} m in {cols['t'][i] - cols['t'][i - 1]:.4g} s, like {count} "
+                        f"steps of this file; isolated glitches are at most max_glitch_share "
+                        f"{policy.max_glitch_share:.0%} of the rows: do the ids name one person each, and are "
+                        "times in seconds and positions in metres?", int(row[i]), tab.use["x"])
+    notes.add("jump", src[fix.jumps], row[fix.jumps], prev=(src[fix.jumps - 1], row[fix.jumps - 1]))
+    dropped = ~fix.keep
+    same = pid[1:] == pid[:-1]
+    near = np.r_[False, dropped[:-1] & same] | np.r_[dropped[1:] & same, False]
+    notes.count["jump_dropped"] += int(dropped.sum())
+    notes.count["jump_split"] += len(fix.splits)
+    out = {c: v[fix.keep] for c, v in cols.items()}
+    out["id"] = fix.person_id[fix.keep]
+    out["near_drop"] = near[fix.keep]
+    return out
+
+
+def _recompute_velocity(cols: dict[str, np.ndarray], notes: _Notes) -> dict[str, np.ndarray]:
+    """Given velocities: glitches and the neighbours of dropped rows get forward differences from positions.
+
+    A one-row track has nothing to recompute from: such a row is dropped.
+    """
+    redo = cols["bad_speed"] | cols["bad_heading"] | cols.get("near_drop", False)
+    if not redo.any():
+        return cols
+    speed, heading = finite_difference_velocity(cols["id"], cols["t"], cols["x"], cols["y"])
+    lone = redo & np.isnan(speed)
+    ok = redo & ~lone
+    cols = {**cols, "speed": np.where(ok, speed, cols["speed"]), "heading": np.where(ok, heading, cols["heading"])}
+    for kind in ("speed", "heading"):
+        notes.count[f"{kind}_fixed"] += int((ok & cols[f"bad_{kind}"]).sum())
+        notes.count[f"{kind}_lone"] += int((lone & cols[f"bad_{kind}"]).sum())
+    notes.count["near_fixed"] += int((ok & ~cols["bad_speed"] & ~cols["bad_heading"]).sum())
+    return {c: v[~lone] for c, v in cols.items()} if lone.any() else cols
+
+
+class _Notes:
+    """Repairs counted while reading: one DataWarning per kind at the end, naming the first rows."""
+
+    KINDS = ("order", "repeat", "conflict", "speed", "heading", "jump")
+
+    def __init__(self):
+        self.rows: dict[str, list[tuple[np.ndarray, ...]]] = {k: [] for k in self.KINDS}
+        self.count: Counter[str] = Counter()
+
+    def add(self, kind: str, src, row: np.ndarray, prev: tuple[np.ndarray, np.ndarray] | None = None):
+        """Rows ``row`` of files ``src`` (and for a jump the rows ``prev`` it leaves from)."""
+        if len(row):
+            src = np.broadcast_to(np.asarray(src, np.int64), np.shape(row))
+            self.rows[kind].append((src, np.asarray(row)) + (prev if prev is not None else (src, row)))
+
+    def warn(self, where: str, tabs: dict[int, _Table], policy: RepairPolicy):
+        for kind in self.KINDS:
+            if not self.rows[kind]:
+                continue
+            src, row, prev_src, prev_row = (np.concatenate(a) for a in zip(*self.rows[kind], strict=True))
+            named = _first_rows(tabs, src, row, prev=(prev_src, prev_row) if kind == "jump" else None)
+            text = self._text(kind, len(row), named, policy)
+            warnings.warn(f"{where}: {text}", DataWarning, stacklevel=3)
+
+    def _text(self, kind: str, n: int, rows: str, policy: RepairPolicy) -> str:
+        c, g = self.count, policy.glitch_speed
+        if kind == "order":
+            return f"{n} row(s) earlier than the row before them of the same person ({rows}): sorted by person " \
+                   "and time"
+        if kind == "repeat":
+            return f"dropped {n} row(s) repeating a person's timestamp"
+        if kind == "conflict":
+            return f"dropped {n} row(s) repeating a person's timestamp with other values ({rows}): kept the first " \
+                   "row of each timestamp in file order"
+        if kind in ("speed", "heading"):
+            fixed, lone = c[f"{kind}_fixed"], c[f"{kind}_lone"]
+            what = f"speed(s) negative or above glitch_speed {g:g} m/s" if kind == "speed" else \
+                f"heading(s) outside {_heading_range(policy)} rad"
+            done = [f"{fixed} recomputed from positions"]
+            if lone:
+                done.append(f"{lone} dropped with their one-row track (nothing to recompute from)")
+            if n - fixed - lone:
+                done.append(f"{n - fixed - lone} dropped with a position jump or a repeated timestamp")
+            return f"{n} {what} ({rows}): {', '.join(done)}"
+        done = [f"dropped {c['jump_dropped']} row(s) cut off by them (a piece of one row, or of at most "
+                f"max_excursion_rows {policy.max_excursion_rows} beside a longer one)"] if c["jump_dropped"] else []
+        if c["jump_split"]:
+            done.append(f"split {c['jump_split']} track(s) where the jump persists (the part after it has a new "
+                        "person id)")
+        if c["near_fixed"]:
+            done.append(f"recomputed the speed and heading of {c['near_fixed']} row(s) next to dropped ones from "
+                        "positions")
+        return (f"{n} position jump(s) faster than glitch_speed {g:g} m/s + jump_tolerance {policy.jump_tolerance:g} "
+                f"m ({rows}): {'; '.join(done)}")
+
+
+def _first_rows(tabs: dict[int, _Table], src: np.ndarray, row: np.ndarray, k: int = 5, prev=None) -> str:
+    """``lines 3, 7 and 2 more`` (one file) or ``a.csv line 3, b.csv line 7`` naming the first ``k`` rows.
+
+    ``prev``: (src, row) of the row before each (a jump from it): ``lines 2->3, ...``.
+    """
+    first = np.lexsort((row, src))[:k]
+    more = f" and {len(row) - len(first)} more" if len(row) > len(first) else ""
+    single = len(tabs) == 1
+
+    def name(s, r, with_file=True):
+        tab = tabs[int(s)]
+        return f"{Path(tab.path).name} line {tab.line(int(r))}" if with_file and not single else str(tab.line(int(r)))
+
+    labels = []
+    for i in first:
+        label = name(src[i], row[i])
+        if prev is not None:
+            ps, pr = prev[0][i], prev[1][i]
+            label = f"{name(ps, pr)}->{name(src[i], row[i], with_file=ps != src[i])}"
+        labels.append(label)
+    if single:
+        return f"line{'s' if len(row) > 1 else ''} {', '.join(labels)}{more}"
+    return ", ".join(labels) + more
+
+
 # -- many files -----------------------------------------------------------------------------------------------------
-def read(path_or_glob: str | os.PathLike, format: str) -> Trajectories:
+def read(path_or_glob: str | os.PathLike, format: str, *, magni_max_gap_s: float = 1.0,
+         magni_min_step_fraction: float = 0.5, eth_ucy_fps: float = 25.0,
+         repair: RepairPolicy | None = None) -> Trajectories:
     """Read one file or every file of a glob (one format) into a :class:`Trajectories`.
 
     See the module docstring for the person-id policy across files and where velocities come from.
+    magni_max_gap_s [s], magni_min_step_fraction: where ``thor-magni`` helmet series are cut into runs.
+    eth_ucy_fps: frames per second of ``eth-ucy`` files.
+    repair: what is repaired, dropped or refused (:class:`RepairPolicy`; None: its defaults).
     """
     if format not in FORMATS:
         raise SettingsError(f"unknown format {format!r}; known formats: {', '.join(FORMATS)}")
+    if not (magni_max_gap_s > 0 and magni_min_step_fraction >= 0 and eth_ucy_fps > 0):
+        raise SettingsError(f"need magni_max_gap_s > 0, magni_min_step_fraction >= 0 and eth_ucy_fps > 0, got "
+                            f"{magni_max_gap_s}, {magni_min_step_fraction}, {eth_ucy_fps}")
+    policy = RepairPolicy() if repair is None else repair
+    if not isinstance(policy, RepairPolicy):
+        raise SettingsError(f"repair must be a RepairPolicy, not {type(policy).__name__}")
     spec = _SPECS[format]
     files = expand(path_or_glob)
-    parts = []
+    parts, tabs, notes = [], {}, _Notes()
     next_run_id = 1
-    for path in files:
-        cols, tab = _read_file(path, format)
+    for k, path in enumerate(files):
+        cols, tab = _read_file(path, format, eth_ucy_fps, policy, notes, k)
         if spec.ids == "runs":
-            cols["id"] = cols["id"] + next_run_id
+            cols["id"] = _runs(cols["id"], cols["t"], magni_max_gap_s, magni_min_step_fraction) + next_run_id
             next_run_id = int(cols["id"].max()) + 1
         parts.append(cols)
+        tabs[k] = tab
     where = str(path_or_glob)
     if spec.ids == "local" and len(parts) > 1:
         _offset_local_ids(parts, where)
     cols = {c: np.concatenate([p[c] for p in parts]) for c in parts[0]}
-    order = np.lexsort((cols["t"], cols["id"]))
+    order = np.lexsort((cols["t"], cols["id"]))  # stable: a timestamp repeated across files keeps file order
     cols = {c: v[order] for c, v in cols.items()}
-    pid, t = cols["id"], cols["t"]
     if len(parts) > 1:  # the same person in two files (global ids) may repeat a timestamp
-        dup = np.r_[False, (pid[1:] == pid[:-1]) & (np.diff(t) == 0)]
-        if dup.any():
-            warnings.warn(f"{where}: dropped {int(dup.sum())} row(s) repeating a person's timestamp across files",
-                          DataWarning, stacklevel=2)
-            cols = {c: v[~dup] for c, v in cols.items()}
-    if "speed" not in cols:
+        cols = _drop_repeats(cols, tabs, notes, policy)
+    cols = _repair_jumps(cols, tabs, notes, policy)
+    given = "speed" in cols
+    if given:
+        cols = _recompute_velocity(cols, notes)
+    notes.warn(where, tabs, policy)
+    if len(cols["id"]) == 0:
+        raise InputError(where, "no row is left after the repairs (see the warnings)")
+    if not given:
         cols = _drop_one_point_tracks(cols, where)
         cols["speed"], cols["heading"] = finite_difference_velocity(cols["id"], cols["t"], cols["x"], cols["y"])
     cols["heading"] = wrap_pi(cols["heading"])
@@ -443,96 +698,3 @@ def _drop_one_point_tracks(cols: dict[str, np.ndarray], where: str) -> dict[str,
         if len(cols["id"]) == 0:
             raise InputError(where, "no track has two or more points")
     return cols
-
-
-# -- backgrounds ----------------------------------------------------------------------------------------------------
-class Background(NamedTuple):
-    """An image to draw under a map: ``imshow(image, extent=extent, origin="upper")`` (row 0 is the top)."""
-
-    image: np.ndarray  # (H, W) grey or (H, W, C) colour, as stored
-    extent: tuple[float, float, float, float]  # (xmin, xmax, ymin, ymax) [m]
-
-
-#: background images of the shipped datasets with no sidecar: file name -> extent (xmin, xmax, ymin, ymax) [m]
-KNOWN_BACKGROUNDS: dict[str, tuple[float, float, float, float]] = {
-    "atc-map.jpg": (-60.0, 80.0, -40.0, 20.0),
-    "thor1.png": (-11.0, 12.0, -10.0, 13.5),
-}
-
-_IMAGE_SUFFIXES = (".png", ".pgm", ".jpg", ".jpeg")
-
-
-def read_background(path: str | os.PathLike) -> Background:
-    """A background image and its extent [m].
-
-    ``path`` is a ROS map_server ``.yaml`` (``image``, ``resolution`` [m/pixel], ``origin`` [m]; if its image is
-    missing, the image of the same name beside the yaml is used), or an image that has such a yaml beside it, is
-    one of :data:`KNOWN_BACKGROUNDS`, or carries the ATC JPEG comment ``xmin X ymin Y xres R yres R`` [mm].
-    """
-    path = Path(os.path.expanduser(str(path)))
-    if not path.is_file():
-        raise InputError(str(path), "file not found")
-    if path.suffix.lower() in (".yaml", ".yml"):
-        return _read_map_yaml(path)
-    image, info = _load_image(path)
-    h, w = image.shape[:2]
-    if path.name in KNOWN_BACKGROUNDS:
-        return Background(image, KNOWN_BACKGROUNDS[path.name])
-    for suffix in (".yaml", ".yml"):
-        if path.with_suffix(suffix).is_file():
-            return Background(image, _read_map_yaml(path.with_suffix(suffix), size=(h, w))[1])
-    m = re.search(rb"xmin\s+(\S+)\s+ymin\s+(\S+)\s+xres\s+(\S+)\s+yres\s+(\S+)", _as_bytes(info.get("comment")))
-    if m:
-        xmin, ymin, xres, yres = (float(v) / 1000.0 for v in m.groups())
-        return Background(image, (xmin, xmin + w * xres, ymin, ymin + h * yres))
-    raise InputError(str(path), "unknown extent: put a map_server .yaml (resolution, origin) beside the image")
-
-
-def _as_bytes(v) -> bytes:
-    return v if isinstance(v, bytes) else str(v or "").encode()
-
-
-def _load_image(path: Path) -> tuple[np.ndarray, dict]:
-    from PIL import Image, UnidentifiedImageError
-
-    try:
-        with Image.open(path) as im:
-            return np.asarray(im), dict(im.info)
-    except (UnidentifiedImageError, OSError) as err:
-        raise InputError(str(path), f"not an image ({err})") from None
-
-
-def _read_map_yaml(path: Path, size: tuple[int, int] | None = None) -> Background:
-    """The flat ``key: value`` map_server yaml (no YAML library needed)."""
-    values: dict[str, tuple[str, int]] = {}
-    for n, line in enumerate(path.read_text(errors="replace").splitlines(), start=1):
-        m = re.match(r"\s*([A-Za-z_]+)\s*:\s*(.*?)\s*(#.*)?$", line)
-        if m:
-            values[m.group(1)] = (m.group(2).strip("'\""), n)
-    for key in ("resolution", "origin"):
-        if key not in values:
-            raise InputError(str(path), f"no {key!r} key (a map_server yaml needs image, resolution, origin)")
-
-    def number_list(key: str) -> list[float]:
-        text, n = values[key]
-        try:
-            return [float(v) for v in text.strip("[]").split(",")]
-        except ValueError:
-            raise InputError(str(path), f"{key} must be numbers, got {text!r}", row=n, column=key) from None
-
-    (res,), origin = number_list("resolution"), number_list("origin")
-    if not res > 0 or len(origin) < 2:
-        raise InputError(str(path), "resolution must be > 0 and origin [x, y, yaw]", row=values["origin"][1])
-    image = None
-    if size is None:
-        candidates = [path.parent / values["image"][0]] if "image" in values else []
-        candidates += [path.with_suffix(s) for s in _IMAGE_SUFFIXES]
-        found = next((c for c in candidates if c.is_file()), None)
-        if found is None:
-            raise InputError(str(path), f"image {values.get('image', ('?',))[0]!r} not found (nor an image named "
-                             f"{path.stem}.png beside the yaml)")
-        image = _load_image(found)[0]
-        size = image.shape[:2]
-    h, w = size
-    x0, y0 = origin[0], origin[1]
-    return Background(image, (x0, x0 + w * res, y0, y0 + h * res))

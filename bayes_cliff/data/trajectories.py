@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Iterable, Iterator, Sequence
+from typing import NamedTuple
 
 import numpy as np
 import pandas as pd
@@ -62,6 +63,70 @@ def finite_difference_velocity(person_id, t, x, y) -> tuple[np.ndarray, np.ndarr
     speed[last] = speed[last - 1]
     heading[last] = heading[last - 1]
     return speed, heading
+
+
+def position_jumps(person_id, t, x, y, max_speed: float, tolerance: float = 0.0) -> np.ndarray:
+    """Steps i -> i + 1 of one person (rows sorted by (person_id, t)) that are position jumps: bool, length n - 1.
+
+    A jump moves farther than ``max_speed * dt + tolerance`` [m/s, s, m]: faster than ``max_speed`` once a
+    position noise of ``tolerance`` is allowed for (a short step of a few centimetres is not a jump).
+    """
+    person_id = np.asarray(person_id)
+    t, x, y = (np.asarray(v, dtype=np.float64) for v in (t, x, y))
+    if len(t) < 2:
+        return np.zeros(0, bool)
+    step = np.hypot(np.diff(x), np.diff(y))
+    with np.errstate(invalid="ignore"):  # max_speed = inf times a step of 0 s between two people
+        return (person_id[1:] == person_id[:-1]) & (step > max_speed * np.diff(t) + tolerance)
+
+
+class JumpRepair(NamedTuple):
+    """What :func:`repair_jumps` decided, per row of its (sorted) input."""
+
+    keep: np.ndarray  #: bool: the row survives
+    person_id: np.ndarray  #: int64: the row's person after splitting (only meaningful where ``keep``)
+    jumps: np.ndarray  #: int: rows that a jump lands on (the row after each jump step)
+    splits: np.ndarray  #: int: rows where a track was split (each starts a new person)
+
+
+def repair_jumps(person_id, t, x, y, *, max_speed: float, tolerance: float, max_rows: int,
+                 first_new_id: int) -> JumpRepair:
+    """Drop short excursions cut off by position jumps, split tracks where a jump persists.
+
+    Rows sorted by (person_id, t). The :func:`position_jumps` cut each track into pieces. A piece of at most
+    ``max_rows`` rows is a glitch and is dropped where its track has a longer piece (more than ``max_rows`` rows)
+    for it to be an excursion from (one that returns to the track, or a track's first or last rows beyond a
+    jump); a piece of one row beside a jump is always dropped. On what is left the jumps are found again: where
+    the track came back (the rows on both sides of the dropped ones are close enough) it stays one track; where a
+    jump remains (the person carries on from the new place, or a track of short pieces only) the track is split
+    and the part after the jump gets a fresh id, ``first_new_id``, ``first_new_id + 1``, ... in (person_id, t)
+    order. Every piece left beside a jump has at least two rows; a one-row track without jumps is kept.
+    """
+    pid = np.asarray(person_id, dtype=np.int64)
+    t, x, y = (np.asarray(v, dtype=np.float64) for v in (t, x, y))
+    n = len(pid)
+    jump = position_jumps(pid, t, x, y, max_speed, tolerance)
+    track_start = np.r_[True, pid[1:] != pid[:-1]] if n else np.zeros(0, bool)
+    piece_start = track_start | np.r_[False, jump] if n else track_start
+    starts = np.flatnonzero(piece_start)
+    lengths = np.diff(np.r_[starts, n])
+    first_piece = track_start[starts]
+    alone = first_piece & np.r_[first_piece[1:], True]  # the only piece of its track
+    track_of = np.cumsum(first_piece) - 1
+    longest = np.maximum.reduceat(lengths, np.flatnonzero(first_piece))[track_of] if n else lengths
+    drop_piece = ~alone & ((lengths == 1) | ((lengths <= max_rows) & (longest > max_rows)))
+    keep = ~np.repeat(drop_piece, lengths)
+    kept = np.flatnonzero(keep)
+    again = position_jumps(pid[kept], t[kept], x[kept], y[kept], max_speed, tolerance)
+    split = np.r_[False, again] if len(kept) else np.zeros(0, bool)
+    new_pid = pid.copy()
+    if split.any():
+        kp = pid[kept]
+        start = np.r_[True, kp[1:] != kp[:-1]] | split
+        first = np.flatnonzero(start)
+        fresh = np.where(split[first], first_new_id + np.cumsum(split[first]) - 1, kp[first])
+        new_pid[kept] = np.repeat(fresh, np.diff(np.r_[first, len(kept)]))
+    return JumpRepair(keep, new_pid, np.flatnonzero(jump) + 1, kept[split])
 
 
 class Trajectories:

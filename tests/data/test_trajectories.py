@@ -8,7 +8,13 @@ import pandas as pd
 import pytest
 
 from bayes_cliff.angles import wrap_pi as wrap_angle
-from bayes_cliff.data.trajectories import COLUMNS, Trajectories, finite_difference_velocity
+from bayes_cliff.data.trajectories import (
+    COLUMNS,
+    Trajectories,
+    finite_difference_velocity,
+    position_jumps,
+    repair_jumps,
+)
 from bayes_cliff.errors import InputError, SettingsError
 
 
@@ -254,6 +260,48 @@ def test_concat(three):
     with pytest.raises(SettingsError, match="5"):
         Trajectories.concat([three, three.select([5])])
     assert len(Trajectories.concat([])) == 0
+
+
+# -- position jumps ---------------------------------------------------------------------------------------------------
+def _jumps(pid, x, max_rows=3):
+    """repair_jumps at 1 Hz along x (7 m/s + 0.5 m): (kept x, person ids of the kept rows, jump rows, split rows)."""
+    pid, x = np.asarray(pid), np.asarray(x, float)
+    t = np.arange(len(x), dtype=float)
+    r = repair_jumps(pid, t, x, np.zeros_like(x), max_speed=7.0, tolerance=0.5, max_rows=max_rows, first_new_id=100)
+    return list(x[r.keep]), list(r.person_id[r.keep]), list(r.jumps), list(r.splits)
+
+
+@pytest.mark.parametrize(("pid", "x", "expected"), [
+    # a one-row teleport that returns: dropped, one track
+    ([1] * 6, [0, 1, 50, 3, 4, 5], ([0, 1, 3, 4, 5], [1] * 5, [2, 3], [])),
+    # a track's first row far away: dropped
+    ([1] * 6, [50, 1, 2, 3, 4, 5], ([1, 2, 3, 4, 5], [1] * 5, [1], [])),
+    # a jump that persists: split, the rest is a new person
+    ([1] * 8, [0, 1, 2, 3, 50, 51, 52, 53], ([0, 1, 2, 3, 50, 51, 52, 53], [1] * 4 + [100] * 4, [4], [4])),
+    # a track of short pieces only (2 + 3 rows): split, nothing dropped
+    ([1] * 5, [0, 1, 50, 51, 52], ([0, 1, 50, 51, 52], [1, 1, 100, 100, 100], [2], [2])),
+    # the last 2 rows beyond a jump from a 5-row track: dropped
+    ([1] * 7, [0, 1, 2, 3, 4, 50, 51], ([0, 1, 2, 3, 4], [1] * 5, [5], [])),
+    # a 2-row excursion that returns to a longer track: dropped ...
+    ([1] * 10, [0, 1, 2, 3, 40, 41, 6, 7, 8, 9], ([0, 1, 2, 3, 6, 7, 8, 9], [1] * 8, [4, 6], [])),
+    # ... but in a track of pieces of at most max_rows rows each piece is a track of its own
+    ([1] * 8, [0, 1, 2, 40, 41, 5, 6, 7],
+     ([0, 1, 2, 40, 41, 5, 6, 7], [1] * 3 + [100] * 2 + [101] * 3, [3, 5], [3, 5])),
+    # a 2-row track whose rows are a jump apart: both dropped; a one-row track and other people untouched
+    ([1, 1, 2, 3, 3, 3], [0, 50, 9, 0, 1, 2], ([9, 0, 1, 2], [2, 3, 3, 3], [1], [])),
+    ([], [], ([], [], [], [])),
+])
+def test_repair_jumps(pid, x, expected):
+    assert _jumps(pid, x) == expected
+
+
+def test_position_jumps_allow_noise_and_ignore_other_people():
+    t = np.array([0.0, 0.033, 0.066, 0.1, 0.1])
+    x = np.array([0.0, 0.6, 0.7, 1.4, 99.0])  # 0.6 m in 33 ms: noise (7 m/s * 0.033 s + 0.5 m = 0.73 m)
+    pid = np.array([1, 1, 1, 1, 2])
+    np.testing.assert_array_equal(position_jumps(pid, t, x, 0 * x, 7.0, 0.5), [False, False, False, False])
+    np.testing.assert_array_equal(position_jumps(pid, t, x, 0 * x, 7.0, 0.0), [True, False, True, False])
+    assert len(position_jumps([1], [0.0], [0.0], [0.0], 7.0)) == 0
 
 
 # -- the reference filter on the real data (counts the published CLiFF-LHMP code reports) --------------------------
