@@ -26,7 +26,9 @@ import hashlib
 import importlib
 import json
 import math
+import os
 import platform
+import re
 import subprocess
 import sys
 import time
@@ -47,7 +49,7 @@ from bayes_cliff.errors import BayesCliffError, SettingsError
 CACHE_VERSION = 1
 
 #: stage name -> module under ``analysis/``, in the order they run (later stages reuse earlier caches)
-STAGES = ("data_efficiency", "horizons", "map_kl", "uncertainty", "qualitative")
+STAGES = ("data_efficiency", "lstm_curves", "horizons", "map_kl", "uncertainty", "qualitative")
 
 #: libraries whose versions the report lists
 LIBRARIES = ("bayes_cliff", "jax", "jaxlib", "numpyro", "arviz", "xarray", "pandas", "numpy", "scipy", "matplotlib",
@@ -116,9 +118,9 @@ class PaperSettings:
     lstm_hidden: int = _from("lstm", "hidden_size")  # paper
     lstm_learning_rate: float = _from("lstm", "learning_rate")  # paper
     lstm_batch_size: int = _from("lstm", "batch_size")
-    lstm_max_steps: int = 1200  # fixed budget + early stopping, the same for every N (fits the 2 h budget here)
-    lstm_eval_every: int = 50
-    lstm_patience: int = 6
+    lstm_max_steps: int = _from("lstm", "max_steps")  # safety budget; early stopping on validation decides, every N
+    lstm_eval_every: int = _from("lstm", "eval_every")  # steps between validation checks
+    lstm_patience: int = _from("lstm", "patience")  # checks without (smoothed) improvement before stopping
     uncertainty_sizes: tuple[int, ...] = (100, 1000)  # N of the calibration study (scarce vs plenty)
     uncertainty_repetitions: int = 2
     svi_steps: int = 1500
@@ -557,7 +559,7 @@ def run(settings: PaperSettings, out: str | Path, *, data_dir: str | Path | None
     data_info = getattr(ctx._data, "info", {}) if ctx._data is not None else {}
     append_history(ctx.out, records, total, command or "bayes-cliff paper")
     report = write_report(ctx.out, settings, data_info, records, results, total_s=total, load_s=load_s,
-                          command=command)
+                          command=command, data_root=ctx.data_dir)
     return PaperRun(report, records, results)
 
 
@@ -653,11 +655,58 @@ def read_history(out: Path) -> pd.DataFrame:
     return pd.DataFrame(rows)
 
 
+#: an absolute path in a text (not a URL's ``//``, not the ``/`` of ``m/s`` or ``1/4``)
+_ABS_PATH = re.compile(r"(?<![\w.:/~$-])/(?=[\w.~-])[^\s`'\"|()\[\],;]*")
+
+#: how committed reports name the data root: its default place beside the checkout (README, ``--data``)
+DATA_ROOT_NAME = "../shared/data"
+
+
+def portable_paths(text: str, *, data_root: str | Path | None = None, cwd: str | Path | None = None) -> str:
+    """``text`` with every absolute path named as any reader can use it: under ``data_root`` as
+    ``../shared/data/REL``, under ``cwd`` (default: the working folder) relative to it, anything else (a
+    scratch folder, a virtual environment) by its last component."""
+    roots = []
+    if data_root is not None:
+        roots.append((Path(os.path.abspath(data_root)), DATA_ROOT_NAME))
+    roots.append((Path(os.path.abspath(cwd or Path.cwd())), ""))
+
+    def name(match: re.Match) -> str:
+        path = Path(os.path.normpath(match.group(0)))
+        for root, label in roots:
+            if path == root or root in path.parents:
+                rel = path.relative_to(root).as_posix()
+                return "/".join(p for p in (label, "" if rel == "." else rel) if p) or "."
+        return path.name or match.group(0)
+
+    return _ABS_PATH.sub(name, text)
+
+
+def _portable(value, **kw):
+    """:func:`portable_paths` on every string of a JSON-like value."""
+    if isinstance(value, str):
+        return portable_paths(value, **kw)
+    if isinstance(value, Mapping):
+        return {k: _portable(v, **kw) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_portable(v, **kw) for v in value]
+    return value
+
+
 def write_report(out: str | Path, settings: PaperSettings, data_info: Mapping[str, Any],
                  records: list[StageRecord], results: Mapping[str, StageResult], *, total_s: float,
-                 load_s: float = 0.0, command: str = "") -> Path:
-    """Write ``out/report.md`` (and ``out/results.json``) from the stage records and results; returns its path."""
+                 load_s: float = 0.0, command: str = "", data_root: str | Path | None = None) -> Path:
+    """Write ``out/report.md`` (and ``out/results.json``) from the stage records and results; returns its path.
+
+    Neither names the machine: absolute paths become :func:`portable_paths` (data under ``data_root``, default
+    :func:`~bayes_cliff.data.paths.shared_data_dir`, as ``../shared/data/...``; the rest relative or by name).
+    """
     out = Path(out)
+    if data_root is None:
+        from bayes_cliff.data.paths import shared_data_dir
+
+        data_root = shared_data_dir()
+    portable = functools.partial(portable_paths, data_root=data_root)
     lines: list[str] = []
     kind = "quick (smoke-test size)" if settings.quick_run else "full"
     history = read_history(out)
@@ -747,9 +796,9 @@ def write_report(out: str | Path, settings: PaperSettings, data_info: Mapping[st
               "affects. Delete `cache/` (or pass `--no-cache`) to recompute everything.", ""]
     report = out / "report.md"
     with atomic_path(report) as tmp:
-        tmp.write_text("\n".join(lines))
+        tmp.write_text(portable("\n".join(lines)))
     summary = {"settings": settings.to_dict(), "data": dict(data_info), "total_s": total_s,
                "stages": [dataclasses.asdict(r) for r in records],
                "numbers": {name: r.numbers for name, r in results.items()}}
-    _save_json(summary, out / "results.json")
+    _save_json(_portable(summary, data_root=data_root), out / "results.json")
     return report

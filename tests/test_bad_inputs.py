@@ -188,9 +188,9 @@ REPAIRABLE_TRACKS = [
 @pytest.mark.parametrize(("name", "fmt", "warning"), REPAIRABLE_TRACKS, ids=[c[0] for c in REPAIRABLE_TRACKS])
 def test_repairable_track_file_goes_through_the_pipeline(name, fmt, warning, tmp_path, capsys, fixtures):
     data = ["--data", BAD / name, "--format", fmt]
-    rc, _, err = run(capsys, "fit", *data, "--out", tmp_path / "map.csv", "--quiet", "--model", fixtures["k1"])
+    rc, _, err = run(capsys, "fit", *data, "--out", tmp_path / "map.csv", "--model", fixtures["k1"])
     assert rc == 0, err
-    assert warning in err
+    assert warning in err  # (--quiet would leave errors only)
     cmap = read_map(tmp_path / "map.csv")
     assert cmap.n_locations > 0 and np.isfinite(np.asarray(cmap.covs)).all()
     for method in ("cliff", "cvm"):

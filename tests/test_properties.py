@@ -70,7 +70,7 @@ def _mass_fn(windings):
     return mass
 
 
-_MASS = {w: _mass_fn(w) for w in (1, 3)}
+_MASS = {w: _mass_fn(w) for w in (1, 3, None)}
 
 swn_params = st.tuples(unit(-20.0, 20.0), unit(-1.0, 5.0), unit(0.05, 1.8), unit(0.02, 2.0), unit(-0.9, 0.9))
 
@@ -87,13 +87,16 @@ def test_semi_wrapped_normal_is_normalised_and_finite(p):
 @FEW
 @given(unit(1.8, 5.0), unit(0.05, 1.0), unit(-0.5, 0.5), unit(0.0, TWO_PI))
 def test_wide_headings_need_more_windings(sd_t, sd_r, corr, mu_t):
-    """W = 1 (3 terms) loses 2·Φ(−3π/σθ) of the mass (documented); W = 3 keeps it for σθ up to 5 rad."""
+    """W = 1 (3 terms around the conditional mean) loses 2·Φ(−3π/σθ|ρ) of the mass (documented); the exact default
+    (windings=None) and W = 3 keep it for σθ up to 5 rad."""
     loc, cov = jnp.array([mu_t, 1.0], jnp.float32), jnp.asarray(cov2(sd_t, sd_r, corr), jnp.float32)
     m1, _ = _MASS[1](loc, cov)
     m3, _ = _MASS[3](loc, cov)
-    expected = 1.0 - 2.0 * norm.sf(3 * np.pi / sd_t)
+    m_exact, _ = _MASS[None](loc, cov)
+    expected = 1.0 - 2.0 * norm.sf(3 * np.pi / (sd_t * np.sqrt(1 - corr**2)))
     assert abs(float(m1) - expected) < 2e-4, (float(m1), expected)
     assert abs(float(m3) - 1.0) < 2e-4
+    assert abs(float(m_exact) - 1.0) < 2e-4
 
 
 @jax.jit
@@ -305,8 +308,9 @@ L_MAP, K_MAP = 4, 3
 a_map = st.tuples(
     st.sampled_from([0.25, 0.5, 1.0, 2.0]),  # grid spacing [m]
     st.lists(st.integers(1, K_MAP), min_size=L_MAP, max_size=L_MAP),  # components per location
-    st.lists(st.tuples(st.floats(0.0, TWO_PI, exclude_max=True), unit(0.0, 3.0), unit(0.01, 2.0),
-                       unit(0.01, 0.8), unit(-0.9, 0.9), unit(0.001, 1.0)), min_size=L_MAP * K_MAP,
+    # sd and correlation keep the smallest eigenvalue >= (1 - |corr|) * 0.03² > 1e-4, the readers' spread floor
+    st.lists(st.tuples(st.floats(0.0, TWO_PI, exclude_max=True), unit(0.0, 3.0), unit(0.03, 2.0),
+                       unit(0.03, 0.8), unit(-0.8, 0.8), unit(0.001, 1.0)), min_size=L_MAP * K_MAP,
              max_size=L_MAP * K_MAP),
     st.lists(st.tuples(unit(0.0, 1.0), unit(0.0, 1.0)), min_size=L_MAP, max_size=L_MAP),
     st.integers(-50, 50),

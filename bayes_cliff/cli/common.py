@@ -1,4 +1,5 @@
-"""The options every command shares, defined once: ``--data``, ``--format``, ``--seed``, ``--json``, ``--out``.
+"""The options commands share, defined once: ``--data``, ``--format``, ``--seed``, ``--json``, ``--out``,
+``--map-format``, and ``--quiet`` (every command: the entry point adds it).
 
 Each ``add_*`` adds one option to a command's parser; a command passes only what differs (whether it is
 required, its help text). ``--format`` takes exactly the names of :data:`bayes_cliff.data.readers.FORMATS`.
@@ -44,3 +45,21 @@ def add_out(parser, *, metavar: str, help: str, required: bool = True,
             default: str | None = None) -> None:
     """``--out``: the file (or, for ``demo`` and ``paper``, the folder) a command writes."""
     parser.add_argument("--out", required=required, default=default, metavar=metavar, help=help)
+
+
+#: the CSV map layouts ``--map-format`` accepts (``auto``: by the column count, 11 reference, 10 online)
+MAP_FORMAT_NAMES = ("auto", "reference", "online")
+
+
+def add_map_format(parser, *, help: str | None = None) -> None:
+    """``--map-format``: the layout of a CSV map (auto-detected by default; NetCDF maps ignore it)."""
+    parser.add_argument("--map-format", default="auto", choices=MAP_FORMAT_NAMES, metavar="LAYOUT",
+                        help=help or "CSV map layout: auto (default: 11 columns reference, 10 online), reference "
+                        "(x, y, θ, ρ, Σ ×4, weight, motion ratio, observation ratio) or online (the online "
+                        "CLiFF-map code: x, y, ρ, θ, Σ over (ρ, θ) ×4, weight, count)")
+
+
+def add_quiet(parser) -> None:
+    """``--quiet``: errors only on stderr (no warnings, no progress bars); the result on stdout stays."""
+    parser.add_argument("--quiet", action="store_true",
+                        help="errors only on stderr: no warnings, no progress bars (the result on stdout stays)")

@@ -12,6 +12,8 @@ HELP = "KL divergence per cell between two CLiFF maps (Monte Carlo, exact densit
 def add_arguments(p):
     p.add_argument("--map-p", required=True, help="map P (.csv reference format or .nc)")
     p.add_argument("--map-q", required=True, help="map Q (.csv or .nc)")
+    common.add_map_format(p, help="layout of the CSV maps P and Q: auto (default, each by its column count), "
+                          "reference or online")
     common.add_out(p, metavar="KL.nc", help="output NetCDF (.nc) with kl_pq, kl_qp, kl_sym and standard errors")
     p.add_argument("--plot", help="also draw a heatmap of KL(P‖Q) to this PNG")
     p.add_argument("--background", help="background image for the plot (occupancy .yaml or a dataset image)")
@@ -32,8 +34,8 @@ def run(args) -> int:
         raise SettingsError("--samples must be at least 2")
     if not str(args.out).endswith(".nc"):
         raise SettingsError("--out must end in .nc (NetCDF)")
-    p = map_files.read(args.map_p)
-    q = map_files.read(args.map_q)
+    p = map_files.read(args.map_p, map_format=args.map_format)
+    q = map_files.read(args.map_q, map_format=args.map_format)
     ds = kl.kl_divergence(p, q, jax.random.key(args.seed), n_samples=args.samples)
     with atomic_path(args.out) as tmp:
         ds.to_netcdf(tmp, engine="h5netcdf")

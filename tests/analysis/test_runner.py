@@ -141,7 +141,7 @@ def test_report_from_fake_results(tmp_path):
     report = paper.write_report(tmp_path, PaperSettings.quick(), info, records, fake_results(), total_s=99.0,
                                 command="bayes-cliff paper --quick")
     text = report.read_text()
-    for needle in ("# CLiFF-LHMP", "bayes-cliff paper --quick", "synthetic scene", "/nowhere/atc", "1 Hz note",
+    for needle in ("# CLiFF-LHMP", "bayes-cliff paper --quick", "synthetic scene", "`atc`", "1 Hz note",
                    "| CLiFF beats LSTM | yes | 2/2 N | yes |", "![ADE against N](figures/data_efficiency.png)",
                    "| data_efficiency | 12.3 | 3 | 5 | 40.0 | ok |", "stage `map_kl` failed (RuntimeError: nope)",
                    "Some words.", "| 100 | cliff | 6 | 0.1 |", "[long](tables/long.csv) (100 rows)",

@@ -33,7 +33,7 @@ def test_shared_options_are_the_same_everywhere(command):
 
 def test_every_track_reading_command_has_data_and_format():
     readers = [c for c in cli.COMMANDS if "format" in _actions(c)]
-    assert set(readers) == {"info", "fit", "score", "train-lstm", "predict", "evaluate"}
+    assert set(readers) == {"info", "fit", "score", "train-lstm", "predict", "evaluate", "update"}
 
 
 def test_unknown_format_is_argparse_one_line_exit_2(capsys):
@@ -48,3 +48,16 @@ def test_help_and_version_return_zero(capsys):
     assert "bayes-cliff" in capsys.readouterr().out
     assert cli.main(["fit", "--help"]) == 0
     assert "--format FMT" in capsys.readouterr().out
+
+
+def test_every_map_reading_command_takes_map_format():
+    from bayes_cliff.maps.io import MAP_FORMATS
+
+    assert common.MAP_FORMAT_NAMES == MAP_FORMATS
+    readers = [c for c in cli.COMMANDS if {"map", "map_p"} & set(_actions(c))]
+    # update reads only a NetCDF map (a CSV holds no sufficient statistics): no CSV layout to choose
+    assert set(readers) - {"update"} == {"score", "predict", "kl"}
+    readers.remove("update")
+    for command in readers:
+        action = _actions(command)["map_format"]
+        assert tuple(action.choices) == MAP_FORMATS and action.default == "auto"

@@ -19,10 +19,58 @@ def test_configure_process_sets_the_backend_and_one_line_warnings(monkeypatch, c
     import matplotlib
 
     monkeypatch.setattr(warnings, "showwarning", warnings.showwarning)
-    cli.configure_process(types.SimpleNamespace(command="info"))
-    assert matplotlib.get_backend().lower() == "agg"
-    warnings.showwarning("repaired 3 rows", UserWarning, "f.py", 1)
+    with warnings.catch_warnings():
+        cli.configure_process(types.SimpleNamespace(command="info"))
+        assert matplotlib.get_backend().lower() == "agg"
+        warnings.showwarning("repaired 3 rows", UserWarning, "f.py", 1)
     assert capsys.readouterr().err == "warning: repaired 3 rows\n"
+
+
+def test_each_kind_of_warning_is_shown_once_and_counted(capsys):
+    from bayes_cliff.errors import DataWarning
+
+    with cli.command_state(types.SimpleNamespace(command="info")):
+        for n in (3, 5, 3):  # the same kind (numbers aside) three times, identical text twice
+            warnings.warn(f"f.csv: dropped {n} rows\nrepeating a timestamp", DataWarning, stacklevel=1)
+        warnings.warn("f.csv: 2 tracks split", DataWarning, stacklevel=1)
+    err = capsys.readouterr().err.splitlines()
+    assert err == ["warning: f.csv: dropped 3 rows repeating a timestamp", "warning: f.csv: 2 tracks split",
+                   "warning: 2 more like this one (not shown; 3 in all): f.csv: dropped 3 rows repeating a timestamp"]
+    assert warnings.showwarning is not cli.WarningLog.show  # restored after the command
+
+
+def test_quiet_is_on_every_command_and_keeps_errors_only(capsys):
+    parser = cli.build_parser()
+    subs = next(a for a in parser._actions if a.dest == "command").choices
+    assert set(subs) == set(cli.COMMANDS)
+    for name, sub in subs.items():
+        assert any(a.dest == "quiet" for a in sub._actions), name
+    map_csv = str(REPO / "tests" / "fixtures" / "maps" / "online_two_locations.csv")
+    data = str(REPO / "tests" / "fixtures" / "formats" / "thor.csv")
+    assert cli.main(["score", "--map", map_csv, "--data", data, "--format", "thor", "--json"]) == 0
+    assert "online CLiFF-map layout" in capsys.readouterr().err
+    assert cli.main(["score", "--map", map_csv, "--data", data, "--format", "thor", "--json", "--quiet"]) == 0
+    got = capsys.readouterr()
+    assert got.err == "" and got.out.startswith("{")
+    assert cli.main(["score", "--map", map_csv, "--data", data, "--format", "thor", "--quiet",
+                     "--map-format", "reference"]) == 2
+    err = capsys.readouterr().err.splitlines()
+    assert len(err) == 1 and "expected 11 columns" in err[0]
+
+
+def test_a_warning_during_a_progress_bar_starts_its_own_line(data, tmp_path, capsys):
+    """predict draws a bar on stderr; the map's repair warnings come while it is open (reading the map)."""
+    import re
+
+    capsys.readouterr()
+    rc = cli.main(["predict", "--map", str(REPO / "tests" / "fixtures" / "maps" / "non_psd.csv"), "--data",
+                   str(data["test"]), "--format", "csv", "--out", str(tmp_path / "p.parquet"), "--samples", "2",
+                   "--horizon", "2", "--dt", "1", "--observe", "3"])
+    assert rc == 0
+    err = capsys.readouterr().err
+    assert "predict:" in err and err.count("warning: ") >= 2  # a bar was drawn and the warnings came
+    for m in re.finditer("warning: ", err):
+        assert m.start() == 0 or err[m.start() - 1] in "\r\n", repr(err[max(0, m.start() - 60):m.end() + 20])
 
 
 def test_only_paper_enables_the_compilation_cache(monkeypatch, tmp_path):
@@ -31,10 +79,11 @@ def test_only_paper_enables_the_compilation_cache(monkeypatch, tmp_path):
     calls = []
     monkeypatch.setattr(warnings, "showwarning", warnings.showwarning)
     monkeypatch.setattr(runner, "enable_compilation_cache", calls.append)
-    cli.configure_process(types.SimpleNamespace(command="fit", out=str(tmp_path)))
-    cli.configure_process(types.SimpleNamespace(command="paper", out=str(tmp_path), no_cache=True))
-    assert calls == []
-    cli.configure_process(types.SimpleNamespace(command="paper", out=str(tmp_path), no_cache=False))
+    with warnings.catch_warnings():
+        cli.configure_process(types.SimpleNamespace(command="fit", out=str(tmp_path)))
+        cli.configure_process(types.SimpleNamespace(command="paper", out=str(tmp_path), no_cache=True))
+        assert calls == []
+        cli.configure_process(types.SimpleNamespace(command="paper", out=str(tmp_path), no_cache=False))
     assert calls == [tmp_path / "cache" / "jax"]
 
 

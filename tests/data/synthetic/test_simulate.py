@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import time
-
 import jax
 import numpy as np
 import pandas as pd
@@ -128,9 +126,7 @@ def test_bad_arguments():
         sy.simulate(5, jax.random.key(0), hz=0.0)
 
 
-def test_two_thousand_long_tracks_quickly():
-    start = time.perf_counter()
+def test_two_thousand_long_tracks():
+    """Enough tracks >= 60 s for the paper's 100..1000 sweep (its speed: benchmarks/bench_pipeline.py)."""
     tr = sy.simulate(2600, jax.random.key(1)).trajectories
-    elapsed = time.perf_counter() - start
     assert len(tr.min_duration(60)) >= 2000
-    assert elapsed < 30, f"{elapsed:.1f} s for 2,600 people"
