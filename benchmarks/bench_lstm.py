@@ -2,7 +2,9 @@
 
     python benchmarks/bench_lstm.py [--sizes 1000] [--seed 0] [--loop-steps 3]
 
-Trains with ``lstm.train`` on N ``_train`` tracks long enough for 3 observed points + 60 s (drawn with
+Trains with ``lstm.train`` (the recipe of ``--model``, default ``models/lstm-atc-paper.toml``: until validation
+stops improving; the target is under 5 minutes for 1,000 tracks on a 2-core machine) on N ``_train`` tracks long
+enough for 3 observed points + 60 s (drawn with
 ``Trajectories.subset``), predicts the ``_test`` tracks >= 60 s, and prints: input sizes, steps, wall time,
 steps/s; inference time after compilation; the time of one jitted ``lax.scan`` training step vs the same step as a
 plain Python loop over time steps calling the cell (eager); ADE/FDE at 10..60 s with a constant-velocity baseline.
@@ -100,7 +102,8 @@ def main(argv=None) -> int:
     ap.add_argument("--sizes", type=int, nargs="+", default=[1000])
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--loop-steps", type=int, default=3)
-    ap.add_argument("--model", default=None, help="model TOML with an [lstm] table (default: LSTMSettings())")
+    ap.add_argument("--model", default="lstm-atc-paper",
+                    help="model TOML with an [lstm] table (default lstm-atc-paper)")
     ap.add_argument("--max-steps", type=int, default=None, help="override the step budget")
     ap.add_argument("--window-stride", type=int, default=None, help="override the window stride")
     ap.add_argument("--save-dir", default=None, help="also save each trained model here")
@@ -153,13 +156,15 @@ def main(argv=None) -> int:
             f" {info['val_windows']} validation)"
         )
         print(
-            f"train: {info['steps']} steps of batch {settings.batch_size} (best {info['best_step']}, validation loss"
-            f" {info['best_val_loss']:.4g}, stopped early: {info['stopped_early']}); {wall:.1f} s wall incl. reading"
-            f" windows and compilation: {info['steps'] / wall:.1f} steps/s"
+            f"train: {info['steps']} of at most {settings.max_steps} steps of batch {settings.batch_size}, ended by the"
+            f" {info['stop_reason']} (best at step {info['best_step']}, validation loss {info['best_val_loss']:.4g};"
+            f" learning-rate cuts at {info['lr_cuts']}); {wall:.1f} s wall incl. windows and compilation:"
+            f" {info['steps'] / wall:.1f} steps/s; load average now {os.getloadavg()[0]:.2f}"
+            + ("  [OVER the 5-minute target]" if wall > 300 else "")
         )
         print(
-            "validation history (step: train/val loss):",
-            " ".join(f"{s}:{a:.3g}/{b:.3g}" for s, a, b in info["history"]),
+            "validation history (step: mean train loss / val loss / lr):",
+            " ".join(f"{h[0]}:{h[1]:.3g}/{h[2]:.3g}/{h[4]:.2g}" for h in info["history"]),
         )
         if args.save_dir:
             lstm.save(trained, Path(args.save_dir) / f"lstm-atc-{n}-seed{args.seed}.npz")

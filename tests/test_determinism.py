@@ -115,7 +115,8 @@ def test_synthetic_pipeline_is_byte_identical_and_atomic(pipeline, tmp_path):
     tracks, root, seen = pipeline
     a, b = root / "a", root / "b"
     names = same_bytes(a, b)
-    assert {str(n) for n in names} == {"map.csv", "pred.parquet", "metrics.csv", "lstm.npz"}
+    assert {str(n) for n in names} == {"map.csv", "pred.parquet", "metrics.csv", "lstm.npz", "lstm.curves.csv",
+                                       "lstm.curves.png"}
     assert_all_written_atomically(a, seen)
     pa, pb = Predictions.read_parquet(a / "pred.parquet"), Predictions.read_parquet(b / "pred.parquet")
     for v in ("x", "y", "alive", "t"):  # the data, not only the bytes

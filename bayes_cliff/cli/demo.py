@@ -30,6 +30,22 @@ PREDICT = dict(observe=8, dt=0.4, horizon=20.0, radius=1.0, beta=1.0, samples=20
 #: report horizons of the metrics table [s]
 HORIZONS = [4.0, 8.0, 12.0, 16.0, 20.0]
 
+#: training-step budget of the demo's LSTM (the paper's recipe trains until validation stops improving; on the
+#: synthetic scene that takes several thousand steps, too slow for a demo: 1,500 steps still left it behind CVM,
+#: ADE 0.56 vs 0.30 m at 4 s)
+DEMO_LSTM_STEPS = 400
+
+
+def lstm_note(table, steps: int) -> str | None:
+    """One line explaining why the LSTM is behind CVM at the shortest horizon, or None when it is not."""
+    h = min(table["horizon_s"])
+    ade = table[table["horizon_s"] == h].set_index("method")["ade_mean"]
+    if "lstm" not in ade or ade["lstm"] <= ade["cvm"]:
+        return None
+    return (f"[demo] note: the LSTM is behind CVM at {h:g} s (ADE {ade['lstm']:.2f} vs {ade['cvm']:.2f} m) because the"
+            f" demo trains it for only {steps} steps to stay quick; a vanilla LSTM needs thousands of steps to learn"
+            " even constant velocity (`bayes-cliff train-lstm` trains until validation stops improving)")
+
 
 class _Stages:
     """Announce each stage on stdout and time it (the timings are printed, never written: same seed, same bytes)."""
@@ -70,14 +86,14 @@ def _simulate(out: Path, people: int, k_sim, k_split):
     return scene, tracks, train, test
 
 
-def _fit_map(out: Path, train, background, k_fit):
+def _fit_map(out: Path, train, background, k_fit, progress: bool = True):
     """The EM map of the training tracks: map.csv, map.nc, map.png."""
     from bayes_cliff.maps import fit as fitting
     from bayes_cliff.maps import io as map_files
     from bayes_cliff.plot import map as plot_map
     from bayes_cliff.plot import save_figure
 
-    cmap = fitting.fit(train, resolution=1.0, engine="em", key=k_fit)
+    cmap = fitting.fit(train, resolution=1.0, engine="em", key=k_fit, progress=progress)
     map_files.write(cmap, out / "map.csv")
     map_files.write(cmap, out / "map.nc")
     ax = plot_map(cmap, background=background)
@@ -102,7 +118,7 @@ def _compare_with_truth(out: Path, scene, cmap, k_kl):
     return div
 
 
-def _predict(out: Path, cmap, train, test, k_pred, k_cvm, k_lstm, with_lstm: bool) -> dict:
+def _predict(out: Path, cmap, train, test, k_pred, k_cvm, k_lstm, with_lstm: bool, progress: bool = True) -> dict:
     """CLiFF-LHMP and CVM (and a small LSTM) predictions of the test people, each to pred_<method>.parquet."""
     from bayes_cliff.prediction.methods import predict
 
@@ -113,9 +129,11 @@ def _predict(out: Path, cmap, train, test, k_pred, k_cvm, k_lstm, with_lstm: boo
     if with_lstm:
         from bayes_cliff.prediction import lstm
 
-        # a smaller LSTM than the paper's (hidden 128, 1,500 steps) so that the demo stays quick
-        lstm_settings = lstm.LSTMSettings(observe=8, dt=0.4, horizon=20.0, hidden_size=64, max_steps=400)
-        model = lstm.train(train, lstm_settings, key=k_lstm)
+        # a smaller, shorter-trained LSTM than the paper's (hidden 128, trained until validation stops improving)
+        # so that the demo stays quick; the demo says so when it is behind CVM (:func:`lstm_note`)
+        lstm_settings = lstm.LSTMSettings(observe=8, dt=0.4, horizon=20.0, hidden_size=64, max_steps=DEMO_LSTM_STEPS,
+                                          eval_every=50, patience=6, lr_patience=2)
+        model = lstm.train(train, lstm_settings, key=k_lstm, progress=progress)
         preds["lstm"] = lstm.predict(model, test, observe=8, horizon=20.0, dt=0.4)
         preds["lstm"].to_parquet(out / "pred_lstm.parquet")
     return preds
@@ -154,12 +172,13 @@ def run(args) -> int:
     with stage("simulate"):
         scene, tracks, train, test = _simulate(out, args.people, k_sim, k_split)
     with stage("fit map (EM)"):
-        cmap = _fit_map(out, train, scene.background, k_fit)
+        cmap = _fit_map(out, train, scene.background, k_fit, progress=not getattr(args, "quiet", False))
     with stage("compare with the true flow field"):
         div = _compare_with_truth(out, scene, cmap, k_kl)
     with stage("predict (CLiFF-LHMP, CVM)"):
         test = test.min_duration(10.0)
-        preds = _predict(out, cmap, train, test, k_pred, k_cvm, k_lstm, with_lstm=not args.no_lstm)
+        preds = _predict(out, cmap, train, test, k_pred, k_cvm, k_lstm, with_lstm=not args.no_lstm,
+                         progress=not getattr(args, "quiet", False))
     with stage("evaluate"):
         table = _evaluate(out, preds, test, scene.background)
 
@@ -176,6 +195,9 @@ def run(args) -> int:
     print("[demo] seconds per stage: " + ", ".join(f"{k} {v:.1f}" for k, v in stage.seconds.items()))
     cols = ["method", "horizon_s", "n_people", "ade_mean", "fde_mean", "ade_min5", "alive_share"]
     print(table[[c for c in cols if c in table.columns]].to_string(index=False, float_format="%.2f"))
+    note = lstm_note(table, DEMO_LSTM_STEPS)
+    if note:
+        print(note)
     print(f"[demo] wrote {len(list(out.iterdir()))} files to {out}/ "
           f"(map: {cmap.n_locations} locations; mean KL(truth‖fit) {summary['kl_truth_fit_mean']:.3f} nats)")
     return 0

@@ -17,7 +17,8 @@ def add_arguments(parser) -> None:
     common.add_seed(parser, help="seed of every random step (default 0)")
     common.add_data(parser, required=False, metavar="FOLDER", help="folder holding atc/ (default: ../shared/data)")
     parser.add_argument("--stages", default=None,
-                        help="comma-separated subset of: data_efficiency, horizons, map_kl, uncertainty, qualitative")
+                        help="comma-separated subset of: data_efficiency, lstm_curves, horizons, map_kl, uncertainty, "
+                             "qualitative")
     parser.add_argument("--repetitions", type=int, default=None, help="override the number of draws per size")
     parser.add_argument("--no-cache", action="store_true", help="recompute everything (cache/ is neither read nor "
                                                                  "written)")
@@ -36,7 +37,7 @@ def run(args) -> int:
     command = "bayes-cliff " + " ".join(sys.argv[1:]) if sys.argv and sys.argv[0].endswith("bayes-cliff") else \
         "bayes-cliff paper" + (" --quick" if args.quick else "") + f" --out {args.out}"
     result = run_paper(settings, args.out, data_dir=args.data, stages=stages, use_cache=not args.no_cache,
-                       progress=not args.no_progress, command=command)
+                       progress=not (args.no_progress or getattr(args, "quiet", False)), command=command)
     for r in result.records:
         print(f"{r.name:16s} {r.status:6s} {r.wall_s:8.1f} s  cache: {r.hits} reused, {r.misses} computed"
               + (f"  {r.error}" if r.error else ""), file=sys.stderr)

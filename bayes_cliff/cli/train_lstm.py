@@ -1,4 +1,5 @@
-"""``bayes-cliff train-lstm``: train the vanilla LSTM baseline and save it to one weights file."""
+"""``bayes-cliff train-lstm``: train the vanilla LSTM baseline and save it to one weights file, with its training
+curves (``WEIGHTS`` with the suffix ``.curves.csv`` and ``.curves.png``) next to it."""
 
 from __future__ import annotations
 
@@ -17,7 +18,34 @@ _OVERRIDES = {
     "min_duration": "min_duration",
     "max_steps": "max_steps",
     "hidden_size": "hidden_size",
+    "patience": "patience",
 }
+
+
+def curves_paths(weights) -> tuple:
+    """(CSV, PNG) paths of the training curves of a weights file: ``w.npz`` -> ``w.curves.csv``, ``w.curves.png``."""
+    from pathlib import Path
+
+    w = Path(weights)
+    stem = w.with_suffix("") if w.suffix else w
+    return stem.with_name(stem.name + ".curves.csv"), stem.with_name(stem.name + ".curves.png")
+
+
+def write_curves(trained, weights) -> tuple:
+    """Write the curves of ``trained`` next to ``weights`` (:func:`curves_paths`); return the two paths."""
+    from bayes_cliff.atomic import atomic_path
+    from bayes_cliff.plot import save_figure
+    from bayes_cliff.plot.training import training_curves
+    from bayes_cliff.prediction.lstm import curves_table
+
+    csv, png = curves_paths(weights)
+    table = curves_table(trained.info)
+    with atomic_path(csv) as tmp:
+        table.to_csv(tmp, index=False)
+    info = trained.info
+    label = f"{info.get('tracks', '?')} tracks, stopped by {info.get('stop_reason', '?')}"
+    save_figure(training_curves({label: table}), png)
+    return csv, png
 
 
 def add_arguments(parser) -> None:
@@ -39,6 +67,12 @@ def add_arguments(parser) -> None:
     parser.add_argument("--min-duration", type=float, default=None, help="only tracks at least this long [s]")
     parser.add_argument("--max-steps", type=int, default=None, help="training step budget (default from [lstm])")
     parser.add_argument("--hidden-size", type=int, default=None, help="LSTM hidden size (default 128)")
+    parser.add_argument("--patience", type=int, default=None,
+                        help="validation checks without improvement before stopping (default from [lstm])")
+    parser.add_argument("--no-curves", action="store_true",
+                        help="do not write the training curves (by default WEIGHTS.curves.csv and WEIGHTS.curves.png,"
+                             " the suffix of WEIGHTS replaced: train and validation loss, smoothed validation loss and"
+                             " learning rate at every validation check)")
 
 
 def run(args) -> int:
@@ -53,14 +87,18 @@ def run(args) -> int:
     overrides = {field: getattr(args, dest) for dest, field in _OVERRIDES.items() if getattr(args, dest) is not None}
     settings = dataclasses.replace(settings, **overrides).check()
     trajectories = read(args.data, args.format)
-    trained = lstm.train(trajectories, settings, key=jax.random.key(args.seed), tracks=args.tracks)
+    trained = lstm.train(trajectories, settings, key=jax.random.key(args.seed), tracks=args.tracks,
+                         progress=not getattr(args, "quiet", False))
     trained.info.update(seed=args.seed, model=model_path)
     lstm.save(trained, args.out)
+    curves = () if args.no_curves else write_curves(trained, args.out)
     info = trained.info
     print(
         f"trained LSTM on {info['tracks']} tracks ({info['train_windows']} training / {info['val_windows']} validation"
-        f" windows): {info['steps']} steps, best validation loss {info['best_val_loss']:.4g} at step"
-        f" {info['best_step']}; wrote {args.out}",
+        f" windows): {info['steps']} of at most {settings.max_steps} steps, ended by the {info['stop_reason']}"
+        f" ({len(info['lr_cuts'])} learning-rate cut(s), final {info['final_learning_rate']:.3g}); best validation"
+        f" loss {info['best_val_loss']:.4g} at step {info['best_step']}; wrote {args.out}"
+        + (f", curves {curves[0]} and {curves[1]}" if curves else ""),
         file=sys.stdout,
     )
     return 0

@@ -18,8 +18,7 @@ def test_paper_protocol_is_read_from_the_atc_paper_preset_and_the_lstm_toml():
     p = s.predict_settings()
     assert dataclasses.replace(p, observe=None, observe_s=3.2) == preset  # the window in points at 1 Hz
     toml = config.table(config.load("lstm-atc-paper"), "lstm")
-    budget = {"max_steps": 1200, "eval_every": 50, "patience": 6}  # the paper run's budget (2 h here)
-    assert s.lstm_settings() == dataclasses.replace(toml, **budget)
+    assert s.lstm_settings() == toml  # the full run trains with the TOML's recipe (issue 13), budget included
     assert s.fit_config()["grid"]["resolution"] == 1.0 and s.priors() == config.table(config.load("atc-paper"),
                                                                                        "priors")
     q = PaperSettings.quick()

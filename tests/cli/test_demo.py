@@ -29,3 +29,14 @@ def test_stages_are_timed_and_announced(capsys):
     with stage("one"):
         pass
     assert capsys.readouterr().out == "[demo] one ...\n" and stage.seconds["one"] >= 0
+
+
+def test_lstm_note_only_when_the_lstm_is_behind_cvm_at_the_shortest_horizon():
+    import pandas as pd
+
+    t = pd.DataFrame({"method": ["cvm", "lstm", "cvm", "lstm"], "horizon_s": [4.0, 4.0, 8.0, 8.0],
+                      "ade_mean": [0.30, 0.74, 1.1, 1.0]})
+    note = demo.lstm_note(t, 400)
+    assert note.startswith("[demo] note: the LSTM is behind CVM at 4 s (ADE 0.74 vs 0.30 m)") and "\n" not in note
+    assert demo.lstm_note(t.assign(ade_mean=[0.3, 0.3, 1.1, 2.0]), 400) is None
+    assert demo.lstm_note(t[t["method"] == "cvm"], 400) is None  # --no-lstm

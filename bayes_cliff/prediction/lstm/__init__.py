@@ -23,11 +23,15 @@ Loss
     3.1 / 11.7 vs 2.1 / 11.3 m with 100.) Gradients are clipped to a global norm of ``clip_norm`` (1).
 
 Budget rule (the same code and rule for 100 and for 1,000 tracks, nothing tuned per size)
-    A fixed budget of ``max_steps`` Adam steps (1,500) of ``batch_size`` windows (64) drawn uniformly (with
-    replacement) from the training windows, whatever the data size; ``val_fraction`` of the *tracks* (10 %, at
-    least one) is held out; every ``eval_every`` steps (100) the validation loss is computed, training stops early
-    after ``patience`` (5) checks without improvement, and the best-validation weights are kept. Fewer tracks thus
-    see more epochs, and early stopping is what guards against over-fitting.
+    Adam steps of ``batch_size`` windows (64) drawn uniformly (with replacement) from the training windows;
+    ``val_fraction`` of the *tracks* (10 %, at least one) is held out. Every ``eval_every`` steps (100) the
+    validation loss is computed and smoothed (EMA, ``val_smoothing`` 0.5); a check improves only if the smoothed loss
+    falls by ``min_improvement`` (0.2 %) relative. After ``lr_patience`` (2) checks without improvement the learning
+    rate is halved (reduce-on-plateau, :mod:`.schedule`), after ``patience`` (6) training stops, and the
+    best-validation weights are kept. ``max_steps`` (5,000) is a safety budget that early stopping should reach
+    first; the record says which ended training (``stop_reason``) and at which step validation was best. Fewer
+    tracks thus see more epochs, and early stopping is what guards against over-fitting. The recipe was chosen on
+    the validation split of the ATC ``_train`` tracks only (``models/lstm-atc-paper.toml``).
 
 Everything random takes a ``jax.random`` key; the same key gives the same weights. In :func:`train`, the draw of
 ``tracks=N`` uses the key itself (``candidates.subset(N, key)``, the draw a map gets from the same key and the same
@@ -35,12 +39,14 @@ candidate set, :func:`training_candidates`); the validation split, initialisatio
 ``fold_in(key, 1)``.
 
 Modules: :mod:`.settings` (``[lstm]`` table), :mod:`.model` (LSTM, normaliser, displacements), :mod:`.windows`
-(windows from tracks), :mod:`.train`, :mod:`.weights` (the ``.npz`` file), :mod:`.prediction`. The plain-loop
+(windows from tracks), :mod:`.schedule` (reduce-on-plateau, early stopping), :mod:`.train`, :mod:`.curves` (the
+training record as a table), :mod:`.weights` (the ``.npz`` file), :mod:`.prediction`. The plain-loop
 references used by tests and benchmarks are in :mod:`bayes_cliff.loops.lstm`.
 """
 
 from __future__ import annotations
 
+from bayes_cliff.prediction.lstm.curves import curves_table
 from bayes_cliff.prediction.lstm.model import (
     LSTM,
     Normaliser,
@@ -53,7 +59,8 @@ from bayes_cliff.prediction.lstm.model import (
     window_losses,
 )
 from bayes_cliff.prediction.lstm.prediction import PREDICT_CHUNK, predict, predict_tracks
-from bayes_cliff.prediction.lstm.settings import LSTMSettings
+from bayes_cliff.prediction.lstm.schedule import Plateau
+from bayes_cliff.prediction.lstm.settings import LR_SCHEDULES, LSTMSettings
 from bayes_cliff.prediction.lstm.train import (
     TrainingDiverged,
     cached_train_step,
@@ -76,9 +83,9 @@ from bayes_cliff.prediction.lstm.windows import (
 )
 
 __all__ = [
-    "FORMAT", "LSTM", "LSTMSettings", "Normaliser", "PREDICT_CHUNK", "RATE_TOLERANCE", "TrainedLSTM",
-    "TrainingDiverged", "VERSION", "at_rate", "cached_train_step", "displacements", "fit_arrays", "init_model",
-    "is_complete", "load", "loss_fn", "make_optimizer", "make_train_step", "padded_to_tracks", "predict",
-    "predict_tracks", "rollout", "rollout_jit", "save", "split_tracks", "track_windows", "tracks_of", "train",
-    "training_candidates", "window_losses", "windows",
+    "FORMAT", "LR_SCHEDULES", "LSTM", "LSTMSettings", "Normaliser", "PREDICT_CHUNK", "Plateau", "RATE_TOLERANCE",
+    "TrainedLSTM", "TrainingDiverged", "VERSION", "at_rate", "cached_train_step", "curves_table", "displacements",
+    "fit_arrays", "init_model", "is_complete", "load", "loss_fn", "make_optimizer", "make_train_step",
+    "padded_to_tracks", "predict", "predict_tracks", "rollout", "rollout_jit", "save", "split_tracks",
+    "track_windows", "tracks_of", "train", "training_candidates", "window_losses", "windows",
 ]

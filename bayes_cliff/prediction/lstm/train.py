@@ -1,10 +1,12 @@
-"""Training the LSTM: a fixed budget of Adam steps on random batches of windows, early stopping on held-out tracks.
+"""Training the LSTM: Adam steps on random batches of windows until validation on held-out tracks stops improving.
 
 Loss: mean squared error of the normalised per-step displacements over the whole horizon, with the model fed its
 own predictions (:func:`bayes_cliff.prediction.lstm.model.loss_fn`). Gradients are clipped to a global norm of
 ``clip_norm``. ``val_fraction`` of the *tracks* (at least one) is held out; every ``eval_every`` steps the
-validation loss is computed, training stops after ``patience`` checks without improvement, and the
-best-validation weights are kept.
+validation loss is computed and fed to the reduce-on-plateau schedule (:mod:`.schedule`: a smoothed validation
+curve, learning-rate cuts after ``lr_patience`` checks without improvement, a stop after ``patience``); the
+best-validation weights are kept. ``max_steps`` is only a safety budget: the record says which of the two ended
+training (``stop_reason``: "patience" or "budget").
 """
 
 from __future__ import annotations
@@ -21,6 +23,7 @@ import optax
 
 from bayes_cliff.errors import SettingsError
 from bayes_cliff.prediction.lstm.model import Normaliser, TrainedLSTM, displacements, init_model, loss_fn, window_losses
+from bayes_cliff.prediction.lstm.schedule import Plateau
 from bayes_cliff.prediction.lstm.settings import LSTMSettings
 from bayes_cliff.prediction.lstm.windows import tracks_of, training_candidates, windows
 
@@ -39,7 +42,10 @@ def make_optimizer(settings: LSTMSettings) -> optax.GradientTransformation:
 
 def make_train_step(optimizer: optax.GradientTransformation, batch_size: int, *, jit: bool = True,
                     displace=displacements):
-    """A step ``(model, opt_state, norm, inputs, targets, n, key) -> (model, opt_state, loss)``.
+    """A step ``(model, opt_state, norm, inputs, targets, n, key[, lr_scale]) -> (model, opt_state, loss)``.
+
+    ``lr_scale`` multiplies the optimizer's updates (for Adam: the learning rate; pass a JAX scalar so that a new
+    value does not compile a new step).
 
     The batch (``batch_size`` windows, uniform with replacement among the first ``n``; rows past ``n`` are padding)
     is drawn inside the step from the full window arrays with ``key``. ``displace`` runs the model
@@ -48,10 +54,11 @@ def make_train_step(optimizer: optax.GradientTransformation, batch_size: int, *,
     two, so repeated trainings compile once per size bucket.)
     """
 
-    def step(model, opt_state, norm, inputs, targets, n, key):
+    def step(model, opt_state, norm, inputs, targets, n, key, lr_scale=1.0):
         idx = jax.random.randint(key, (batch_size,), 0, n)
         loss, grads = eqx.filter_value_and_grad(loss_fn)(model, norm, inputs[idx], targets[idx], displace=displace)
         updates, opt_state = optimizer.update(grads, opt_state, eqx.filter(model, eqx.is_array))
+        updates = jax.tree.map(lambda u: u * lr_scale, updates)
         return eqx.apply_updates(model, updates), opt_state, loss
 
     return eqx.filter_jit(step) if jit else step
@@ -131,23 +138,32 @@ def fit_arrays(
 
 
 def _train_loop(model, norm, train_set, val_set, settings: LSTMSettings, key, progress: bool):
-    """Adam steps with validation checks and early stopping; returns (best model, training record)."""
+    """Adam steps with validation checks, reduce-on-plateau and early stopping; returns (best model, record).
+
+    ``history`` rows: (step, mean training loss since the previous check, validation loss, smoothed validation loss,
+    learning rate during those steps); row 0 is the untrained model.
+    """
     from tqdm.auto import tqdm
 
     optimizer, step = cached_train_step(settings.learning_rate, settings.clip_norm, settings.batch_size)
     opt_state = optimizer.init(eqx.filter(model, eqx.is_array))
     tr_in, tr_out, n_tr = train_set
     va_in, va_out, n_va = val_set
-    best_loss, best_model, best_step, stale = math.inf, model, 0, 0
-    history: list[tuple[int, float, float]] = []
-    steps_done = 0
+    best_loss, best_model, best_step = math.inf, model, 0
+    plateau = Plateau.start(settings)
+    val0 = float(_val_loss(model, norm, va_in, va_out, n_va))
+    history: list[tuple[int, float, float, float, float]] = [(0, math.nan, val0, val0, plateau.learning_rate)]
+    lr_cuts: list[int] = []
+    steps_done, running = 0, []
     bar = tqdm(total=settings.max_steps, desc="train-lstm", unit="step", disable=not progress, leave=False)
-    history.append((0, math.nan, float(_val_loss(model, norm, va_in, va_out, n_va))))  # before training
     try:
         for i in range(settings.max_steps):
-            model, opt_state, loss = step(model, opt_state, norm, tr_in, tr_out, n_tr, jax.random.fold_in(key, i))
+            scale = jnp.float32(plateau.learning_rate / settings.learning_rate)
+            model, opt_state, loss = step(model, opt_state, norm, tr_in, tr_out, n_tr, jax.random.fold_in(key, i),
+                                          scale)
             loss = float(loss)
             steps_done = i + 1
+            running.append(loss)
             bar.update(1)
             if not math.isfinite(loss):
                 raise TrainingDiverged(
@@ -156,20 +172,24 @@ def _train_loop(model, norm, train_set, val_set, settings: LSTMSettings, key, pr
                 )
             if steps_done % settings.eval_every == 0 or steps_done == settings.max_steps:
                 val = float(_val_loss(model, norm, va_in, va_out, n_va))
-                history.append((steps_done, loss, val))
-                bar.set_postfix(loss=f"{loss:.3g}", val=f"{val:.3g}")
                 if not math.isfinite(val):
                     raise TrainingDiverged(f"lstm: validation loss became {val} at step {steps_done}; nothing saved")
+                lr = plateau.learning_rate
+                plateau = plateau.update(val, settings)
+                history.append((steps_done, float(np.mean(running)), val, plateau.smoothed, lr))
+                running = []
+                bar.set_postfix(loss=f"{history[-1][1]:.3g}", val=f"{val:.3g}", lr=f"{lr:.2g}")
                 if val < best_loss:
-                    best_loss, best_model, best_step, stale = val, model, steps_done, 0
-                else:
-                    stale += 1
-                    if stale >= settings.patience:
-                        break
+                    best_loss, best_model, best_step = val, model, steps_done
+                if plateau.cut:
+                    lr_cuts.append(steps_done)
+                if plateau.stop:
+                    break
     finally:
         bar.close()
     info = {"steps": steps_done, "best_step": best_step, "best_val_loss": best_loss,
-            "stopped_early": steps_done < settings.max_steps, "history": history}
+            "stop_reason": "patience" if plateau.stop else "budget", "stopped_early": steps_done < settings.max_steps,
+            "lr_cuts": lr_cuts, "final_learning_rate": plateau.learning_rate, "history": history}
     return best_model, info
 
 

@@ -10,6 +10,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pandas as pd
 import pytest
 
 from bayes_cliff import config
@@ -27,6 +28,30 @@ def test_loss_falls_to_near_zero_on_straight_tracks(trained):
     truth = new.padded(columns=("x", "y"))[0]
     err = np.hypot(pred.ds["x"].values[:, 0] - truth[:, 3:12, 0], pred.ds["y"].values[:, 0] - truth[:, 3:12, 1])
     assert err.max() < 0.5, err.max()  # metres, after 8 s at about 1 m/s
+
+
+def test_record_says_what_ended_training_and_keeps_the_best_check(trained):
+    info = trained.info
+    assert info["stop_reason"] in ("patience", "budget")
+    assert (info["stop_reason"] == "budget") == (info["steps"] == SMALL.max_steps)
+    table = lstm.curves_table(info)
+    assert list(table.columns) == [*lstm.curves.COLUMNS, "best"]
+    best = table[table["best"]]
+    assert len(best) == 1 and best["val_loss"].iloc[0] == table["val_loss"].min() == info["best_val_loss"]
+    assert int(best["step"].iloc[0]) == info["best_step"]
+    lr = table["learning_rate"].to_numpy()
+    assert lr[0] == SMALL.learning_rate and np.all(np.diff(lr) <= 0) and lr.min() >= SMALL.min_learning_rate
+    # a row's rate is the one used up to its check: a cut decided at a check shows in the next row
+    cut_steps = [int(s) for s, a, b in zip(table["step"][:-1], lr[:-1], lr[1:], strict=True) if b < a]
+    assert cut_steps == info["lr_cuts"]
+
+
+def test_patience_stops_training_on_a_flat_validation_curve(tracks):
+    flat = dataclasses.replace(SMALL, learning_rate=1e-9, min_learning_rate=1e-9, max_steps=200, eval_every=10,
+                               patience=3, min_improvement=0.01)
+    info = lstm.train(tracks, flat, key=jax.random.key(5), progress=False).info
+    # the check at step 10 sets the reference, the next 3 checks are stale (< 1% better): stop at step 40
+    assert info["stop_reason"] == "patience" and info["steps"] == 40 and info["lr_cuts"] == []
 
 
 def test_same_seed_same_weights_and_other_seed_differs(tracks):
@@ -86,6 +111,13 @@ def test_paper_model_toml_and_cli(tmp_path, tracks):
     assert train_lstm.run(args) == 0
     loaded = lstm.load(out)
     assert loaded.settings.max_steps == 3 and loaded.settings.hidden_size == 16 and loaded.info["seed"] == 1
+    assert loaded.info["stop_reason"] == "budget" and loaded.info["steps"] == 3  # 3 steps < any patience
+    curves = pd.read_csv(tmp_path / "out" / "w.curves.csv")
+    assert list(curves["step"]) == [0, 3] and curves["best"].sum() == 1 and np.isnan(curves["train_loss"][0])
+    import matplotlib.image
+
+    png = matplotlib.image.imread(tmp_path / "out" / "w.curves.png")  # a drawn figure, not a blank canvas
+    assert png.shape[0] > 100 and png[..., :3].std() > 0.05
     assert loaded.info["tracks"] == 10 and loaded.info["train_tracks"] + loaded.info["val_tracks"] == 10
     args = parser.parse_args(["--data", str(csv), "--format", "csv", "--out", str(out), "--horizon", "30"])
     with pytest.raises(SettingsError, match="found 0 track"):
