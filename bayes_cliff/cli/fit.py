@@ -18,9 +18,17 @@ def add_arguments(parser) -> None:
     parser.add_argument("--model", metavar="TOML", help="model configuration ([grid], [priors], [fit] tables)")
     parser.add_argument("--resolution", type=float, metavar="M", help="grid spacing [m] (default 1.0)")
     parser.add_argument("--radius", type=float, metavar="M", help="gathering radius [m] (default: the resolution)")
-    parser.add_argument("--engine", choices=("em", "svi"), help="em: MAP point map (default); svi: posterior map")
+    parser.add_argument("--engine", choices=("em", "svi", "laplace"),
+                        help="em: MAP point map (default); laplace: posterior map (per-cell Laplace at the MAP, "
+                        "agrees best with NUTS); svi: posterior map (mean-field SVI)")
     common.add_seed(parser)
-    parser.add_argument("--quiet", action="store_true", help="no progress bar")
+    scale = parser.add_argument_group("large data (EM; docs/scaling.md)")
+    scale.add_argument("--stream", action="store_true", help="read the files one at a time, memory bounded by the "
+                       "map (automatic above 1 GB of input)")
+    scale.add_argument("--chunk-rows", type=int, metavar="N", help="rows gathered at once when streaming")
+    scale.add_argument("--dask", action="store_true", help="run the streamed fit on Dask workers")
+    scale.add_argument("--workers", type=int, metavar="N", help="with --dask: local worker processes (default: cores)")
+    scale.add_argument("--scheduler", metavar="ADDRESS", help="with --dask: an existing cluster's scheduler")
 
 
 def run(args) -> int:
@@ -36,15 +44,22 @@ def run(args) -> int:
         if value is not None and not value > 0:
             raise SettingsError(f"--{name} must be > 0 m (got {value})")
     config = settings(args.model) if args.model else None  # validate the model file before reading data
-    tr = read(args.data, args.format)
-    cmap = fit(
-        tr, resolution=args.resolution, radius=args.radius, engine=args.engine, key=jax.random.key(args.seed),
-        config=args.model, progress=not args.quiet,
-    )
+    from bayes_cliff.maps.distributed import fit_command
+
+    cmap = fit_command(args, config)
+    if cmap is None:  # in memory
+        tr = read(args.data, args.format)
+        cmap = fit(
+            tr, resolution=args.resolution, radius=args.radius, engine=args.engine, key=jax.random.key(args.seed),
+            config=args.model, progress=not getattr(args, "quiet", False),
+            return_stats=out.suffix.lower() != ".csv" and (args.engine or (config.fit.engine if config else "em"))
+            == "em",
+        )
+    online, cmap = (cmap, cmap.map) if hasattr(cmap, "stats") else (None, cmap)
     if cmap.n_locations == 0:
         need = (config.grid if config else GridSettings()).min_count
         raise InputError(str(args.data), f"no grid cell has at least {need} moving observations; nothing to write")
-    write(cmap, out)
+    write(online if online is not None else cmap, out)
     kind = "posterior map" if cmap.n_draws is not None else "map"
     extra = f", {cmap.n_draws} draws" if cmap.n_draws is not None else ""
     print(f"wrote {kind} {out}: {cmap.n_locations} locations, {cmap.n_active_components()} components{extra} "

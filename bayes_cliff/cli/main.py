@@ -6,13 +6,19 @@ Each subcommand lives in ``bayes_cliff/cli/<name>.py`` with ``HELP``, ``add_argu
 
 This module is the only place that changes process-wide state (:func:`configure_process`): the matplotlib
 backend, how warnings are shown, and (``paper`` only) JAX's persistent compilation cache. Library code never does.
+
+Messages: a warning prints as one line ``warning: ...`` on stderr through ``tqdm.write`` (so it lands above a
+progress bar, never inside one); each kind (the message with its numbers left out) prints once, and a kind that
+came again gets one count line at the end of the command. ``--quiet`` (every command) keeps errors only.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import importlib
 import os
+import re
 import sys
 import warnings
 from pathlib import Path
@@ -29,12 +35,14 @@ COMMANDS = {
     "predict": "predict",
     "evaluate": "evaluate",
     "kl": "kl",
+    "diagnose": "diagnose",
+    "update": "update",
     "paper": "paper",
 }
 
 
 #: commands whose ``--out`` is a folder (every other command's ``--out`` / ``--plot`` is a file)
-FOLDER_OUTPUTS = ("demo", "paper")
+FOLDER_OUTPUTS = ("demo", "paper", "diagnose")
 
 #: the range of ``--seed`` (``jax.random.key`` takes a signed 64-bit integer)
 SEED_MIN, SEED_MAX = -(2**63), 2**63 - 1
@@ -45,8 +53,37 @@ class _Parser(argparse.ArgumentParser):
         self.exit(2, f"{self.prog}: error: {message}\n")
 
 
-def _show_warning(message, category, filename, lineno, file=None, line=None):
-    print(f"warning: {message}", file=sys.stderr)
+#: numbers in a warning's text; a warning's *kind* is its category and text without them
+_NUMBER = re.compile(r"[-+]?\d+(?:\.\d+)?(?:e[-+]?\d+)?")
+
+
+def _write_line(text: str) -> None:
+    """One line on stderr through tqdm's writer: an open bar is cleared, the line printed, the bar redrawn."""
+    from tqdm import tqdm
+
+    tqdm.write(text, file=sys.stderr)
+
+
+class WarningLog:
+    """Shows the first warning of each kind as one line and counts the repeats (:meth:`summary` reports them)."""
+
+    def __init__(self):
+        self.kinds: dict[tuple[str, str], list] = {}  # kind -> [first message, count]
+
+    def show(self, message, category, filename, lineno, file=None, line=None):
+        text = " ".join(str(message).split())  # one line, whatever the library wrote
+        kind = (getattr(category, "__name__", str(category)), _NUMBER.sub("#", text))
+        seen = self.kinds.setdefault(kind, [text, 0])
+        seen[1] += 1
+        if seen[1] == 1:
+            _write_line(f"warning: {text}")
+
+    def summary(self) -> None:
+        """One line per kind that came more than once: how often, and its first message (shortened)."""
+        for first, n in self.kinds.values():
+            if n > 1:
+                short = first if len(first) <= 90 else first[:87] + "..."
+                _write_line(f"warning: {n - 1} more like this one (not shown; {n} in all): {short}")
 
 
 def _agg_backend() -> None:
@@ -59,20 +96,40 @@ def _agg_backend() -> None:
         os.environ["MPLBACKEND"] = "Agg"
 
 
-def configure_process(args) -> None:
-    """The process-wide state of a command run: Agg backend, one-line warnings on stderr, and for ``paper``
-    (unless ``--no-cache``) JAX's persistent compilation cache in ``OUT/cache/jax``."""
+def configure_process(args) -> WarningLog:
+    """The process-wide state of a command run: Agg backend, warnings shown by a :class:`WarningLog` (none with
+    ``--quiet``), and for ``paper`` (unless ``--no-cache``) JAX's persistent compilation cache in
+    ``OUT/cache/jax``. Returns the log (:func:`command_state` restores the warning settings afterwards)."""
     _agg_backend()
-    warnings.showwarning = _show_warning
+    log = WarningLog()
+    warnings.showwarning = log.show
+    if getattr(args, "quiet", False):
+        warnings.simplefilter("ignore")
+    else:  # every repeat reaches the log, which shows a kind once and counts the rest
+        warnings.filterwarnings("always", category=UserWarning)
     if args.command == "paper" and not getattr(args, "no_cache", False):
         from analysis.runner import enable_compilation_cache
 
         enable_compilation_cache(Path(args.out) / "cache" / "jax")
+    return log
+
+
+@contextlib.contextmanager
+def command_state(args):
+    """:func:`configure_process` for the length of one command; the warning filters and display are restored
+    afterwards, and the repeated kinds are counted (also when the command fails)."""
+    with warnings.catch_warnings():
+        log = configure_process(args)
+        try:
+            yield log
+        finally:
+            log.summary()
 
 
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="bayes-cliff", description="CLiFF maps of dynamics and long-term human motion prediction.")
     from bayes_cliff import __version__
+    from bayes_cliff.cli import common
 
     parser.add_argument("--version", action="version", version=f"bayes-cliff {__version__}")
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
@@ -80,6 +137,7 @@ def build_parser() -> argparse.ArgumentParser:
         module = importlib.import_module(f"bayes_cliff.cli.{module_name}")
         p = sub.add_parser(name, help=module.HELP, description=module.HELP)
         module.add_arguments(p)
+        common.add_quiet(p)
         p.set_defaults(_run=module.run)
     return parser
 
@@ -96,14 +154,14 @@ def main(argv: list[str] | None = None) -> int:
               file=sys.stderr)
         return 2
     try:
-        configure_process(args)
-        if args.command not in FOLDER_OUTPUTS:  # a bad --out / --plot fails now, not after the work
-            from bayes_cliff.atomic import check_target
+        with command_state(args):
+            if args.command not in FOLDER_OUTPUTS:  # a bad --out / --plot fails now, not after the work
+                from bayes_cliff.atomic import check_target
 
-            for name in ("out", "plot"):
-                if getattr(args, name, None):
-                    check_target(getattr(args, name))
-        return int(args._run(args) or 0)
+                for name in ("out", "plot"):
+                    if getattr(args, name, None):
+                        check_target(getattr(args, name))
+            return int(args._run(args) or 0)
     except BayesCliffError as err:
         print(f"bayes-cliff {args.command}: error: {err}", file=sys.stderr)
         return 2

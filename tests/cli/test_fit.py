@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import sys
 
 import jax
@@ -112,7 +113,9 @@ def test_svi_engine_wiring(data, monkeypatch):
     out = fit(tr, engine="svi", key=jax.random.key(0), progress=False, config={"fit": {"svi_steps": 7}})
     assert isinstance(seen["init"], CliffMap) and out is seen["init"]
     assert seen["cells"].n_cells == seen["init"].n_locations
-    assert seen["priors"] == Priors() and seen["kw"]["steps"] == 7 and seen["kw"]["num_draws"] == 100
+    # SVI starts from the BIC-selected EM map, in its K_max = [fit] max_components slots
+    assert seen["priors"] == dataclasses.replace(Priors(), n_components=FitSettings().max_components)
+    assert seen["kw"]["steps"] == 7 and seen["kw"]["num_draws"] == 100
     monkeypatch.setitem(sys.modules, "bayes_cliff.maps.svi", None)  # as if svi.py were missing
     with pytest.raises(SettingsError, match="SVI engine is not installed"):
         fit(tr, engine="svi", key=jax.random.key(0), progress=False)

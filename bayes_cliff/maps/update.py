@@ -1,0 +1,329 @@
+"""Online updates of a map from its per-cell sufficient statistics (stepwise EM with a forgetting factor).
+
+Given an :class:`~bayes_cliff.maps.mapstats.OnlineMap` (a map and the E-step statistics of all the data it has
+seen, centred on its means) and a new batch of trajectories:
+
+* every statistic and effective count of the map is multiplied by ``decay`` (the forgetting factor, in (0, 1]:
+  after ``a`` more updates a batch weighs ``decay**a``; 1 keeps everything, like a refit on the whole history);
+* **visited cells** (cells of the map that gather moving samples of the batch) run EM on the new samples with the
+  old statistics as a fixed part of the objective: each iteration takes the E-step of the new samples under the
+  current mixture, re-centres the old statistics on the current means (their responsibilities and windings stay
+  those of the mixture that made them), adds the two and runs the ECM M-step of :func:`~.em.m_step` (same
+  priors). The objective, old part Σ_k n_k (log w_k − log 2π − ½ log|Σ_k|) − ½ tr(Σ_k⁻¹ S_k) + new
+  log-likelihood + log prior, never decreases; cells stop as in :func:`~.em.fit_em` (relative change ``tol``);
+* **new cells** (at least ``min_count`` moving samples in the batch, not in the map) are fitted from scratch by
+  :func:`~.em.fit_em` (k-means++ seeded by ``key``);
+* **untouched cells** keep their mixtures (their statistics decay with the rest).
+
+Components are never born in a visited cell (a slot pruned stays pruned); a cell whose flow changes completely
+needs a refit. Cells with fewer than ``min_count`` moving samples in one batch that are not in the map are left
+out (as in a fit of that batch alone).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import warnings
+from functools import partial
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax import lax
+
+from bayes_cliff.angles import wrap_pi
+from bayes_cliff.errors import DataWarning, SettingsError
+from bayes_cliff.maps.cells import RaggedCells, pack_rows
+from bayes_cliff.maps.cliffmap import CliffMap
+from bayes_cliff.maps.em import EMParams, PriorArrays, SuffStats, log_prior, m_step, sufficient_stats
+from bayes_cliff.maps.mapstats import MapStats, OnlineMap
+from bayes_cliff.maps.stream import (
+    _next_pow2,
+    cell_stats,
+    centres_of,
+    concat_online,
+    encode,
+    fit_cells,
+    gather_members,
+)
+
+#: default forgetting factor per update (chosen on the ATC hours, ``benchmarks/bench_scale.py --update``)
+DEFAULT_DECAY = 0.8
+_LOG_2PI = float(np.log(2 * np.pi))
+
+
+# ------------------------------------------------------------------------------------------------ stepwise EM
+def recentre(n, s1, s2, old_means, new_means):
+    """Statistics centred on ``old_means`` re-centred on ``new_means`` (θ differences wrapped; any array lib)."""
+    xp = jnp if isinstance(n, jax.Array) else np
+    d = xp.stack([wrap_pi(new_means[..., 0] - old_means[..., 0]), new_means[..., 1] - old_means[..., 1]], -1)
+    s1n = s1 - n[..., None] * d
+    outer = s1[..., :, None] * d[..., None, :]
+    s2n = s2 - outer - xp.swapaxes(outer, -1, -2) + n[..., None, None] * d[..., :, None] * d[..., None, :]
+    return s1n, s2n
+
+
+def old_part(n, s2c, params: EMParams):
+    """Σ_k n_k (log w_k − log 2π − ½ log|Σ_k|) − ½ tr(Σ_k⁻¹ S_k) over live components (C,): the expected
+    complete-data log-likelihood of the old data with their responsibilities fixed (``s2c`` centred on μ)."""
+    alive = params.alive
+    tt, tr, rr = params.covs[..., 0, 0], params.covs[..., 0, 1], params.covs[..., 1, 1]
+    det = jnp.where(alive, tt * rr - tr * tr, 1.0)
+    trace = (rr * s2c[..., 0, 0] - 2 * tr * s2c[..., 0, 1] + tt * s2c[..., 1, 1]) / det
+    logw = jnp.log(jnp.where(alive, params.weights, 1.0))
+    q = n * (logw - _LOG_2PI - 0.5 * jnp.log(det)) - 0.5 * trace
+    return jnp.where(alive, q, 0.0).sum(-1)
+
+
+@partial(jax.jit, static_argnames=("windings",))
+def _stepwise(values, mask, row_cell, params0: EMParams, n0, s1_0, s2_0, count, prior: PriorArrays, tol, max_iter,
+              *, windings: int):
+    """EM on the new rows with the old statistics fixed; returns (params, iterations per cell, converged)."""
+    c = params0.weights.shape[0]
+    n_eff = jnp.maximum(count, 1.0)
+
+    def objective(params):
+        st = sufficient_stats(values, mask, row_cell, params, c, windings)
+        s1o, s2o = recentre(n0, s1_0, s2_0, params0.means, params.means)
+        obj = st.loglik + old_part(n0, s2o, params) + log_prior(params, prior)
+        total = SuffStats(n=n0 + st.n, s1=s1o + st.s1, s2=s2o + st.s2, loglik=st.loglik, count=count)
+        return obj, total
+
+    def cond(s):
+        return (s[0] < max_iter) & ~jnp.all(s[3])
+
+    def body(s):
+        it, params, obj, conv, n_iter = s
+        new_obj, total = objective(params)
+        done = (it > 0) & (jnp.abs(new_obj - obj) <= tol * jnp.maximum(jnp.abs(new_obj), n_eff))
+        conv = conv | done
+        stepped = m_step(total, params, prior)
+        keep = conv[:, None]
+        params = EMParams(
+            weights=jnp.where(keep, params.weights, stepped.weights),
+            means=jnp.where(keep[..., None], params.means, stepped.means),
+            covs=jnp.where(keep[..., None, None], params.covs, stepped.covs),
+            alive=jnp.where(keep, params.alive, stepped.alive),
+        )
+        return it + 1, params, jnp.where(conv, obj, new_obj), conv, n_iter + (~conv).astype(jnp.int32)
+
+    init = (jnp.int32(0), params0, jnp.full(c, -jnp.inf), count <= 0, jnp.zeros(c, jnp.int32))
+    out = lax.while_loop(cond, body, init)
+    return out[1], out[4], out[3]
+
+
+def _pad(a, n, fill=0):
+    a = np.asarray(a)
+    return np.concatenate([a, np.full((n - len(a),) + a.shape[1:], fill, a.dtype)])
+
+
+def update_visited(cells: RaggedCells, cmap: CliffMap, stats: MapStats, priors, fit_settings, *, max_iter: int,
+                   tol: float) -> tuple[CliffMap, MapStats, np.ndarray]:
+    """Stepwise EM of the map's cells (``cmap``/``stats``, already decayed) on their new samples ``cells`` (same
+    order); returns the updated map, its statistics and the EM iterations per cell."""
+    c = cells.n_cells
+    cp, packed = _next_pow2(max(c, 1)), pack_rows(cells, fit_settings.row_length)
+    rp = max(128, _next_pow2(len(packed.row_cell)))
+    covs = _pad(np.asarray(cmap.covs, np.float32), cp)
+    covs[c:] = np.eye(2, dtype=np.float32)
+    f32 = lambda a: jnp.asarray(a, jnp.float32)  # noqa: E731
+    params0 = EMParams(f32(_pad(cmap.weights, cp)), f32(_pad(cmap.means, cp)), f32(covs),
+                       jnp.asarray(_pad(np.asarray(cmap.mask), cp, False)))
+    count = _pad(stats.count + cells.counts, cp)
+    params, n_iter, _ = _stepwise(
+        jnp.asarray(_pad(packed.values, rp)), jnp.asarray(_pad(packed.mask, rp, False)),
+        jnp.asarray(_pad(packed.row_cell, rp)), params0, f32(_pad(stats.n, cp)), f32(_pad(stats.s1, cp)),
+        f32(_pad(stats.s2, cp)), f32(count), PriorArrays.of(priors), jnp.float32(tol), jnp.int32(max_iter),
+        windings=int(fit_settings.windings))
+    new = dataclasses.replace(cmap, weights=params.weights[:c], means=params.means[:c], covs=params.covs[:c],
+                              mask=params.alive[:c])
+    new, perm = sort_components(new)
+    # statistics under the final mixtures: old (re-centred, pruned slots dropped) + E-step of the new samples
+    n_old = np.take_along_axis(stats.n, perm, 1)
+    s1_old = np.take_along_axis(stats.s1, perm[..., None], 1)
+    s2_old = np.take_along_axis(stats.s2, perm[..., None, None], 1)
+    old_means = np.take_along_axis(np.asarray(cmap.means, np.float64), perm[..., None], 1)
+    s1o, s2o = recentre(n_old, s1_old, s2_old, old_means, np.asarray(new.means, np.float64))
+    n, s1, s2 = cell_stats(cells, new, windings=fit_settings.windings, row_length=fit_settings.row_length)
+    live = np.asarray(new.mask)
+    st = stats._replace(n=np.where(live, n_old + n, 0.0), s1=np.where(live[..., None], s1o + s1, 0.0),
+                        s2=np.where(live[..., None, None], s2o + s2, 0.0))
+    return new, st, np.asarray(n_iter)[:c]
+
+
+def sort_components(cmap: CliffMap) -> tuple[CliffMap, np.ndarray]:
+    """Components by decreasing weight, dead slots last (weight 0, mean 0, identity covariance); also returns
+    the order (new slot i was slot ``order[c, i]``)."""
+    w, mask = np.asarray(cmap.weights, np.float64), np.asarray(cmap.mask, bool)
+    order = np.argsort(-np.where(mask, w, -1.0), axis=1, kind="stable")
+
+    def take(a):
+        a = np.asarray(a)
+        return np.take_along_axis(a, order.reshape(order.shape + (1,) * (a.ndim - 2)), 1)
+
+    w, means, covs, mask = take(w), take(cmap.means), take(cmap.covs), take(mask)
+    w = np.where(mask, w, 0.0)
+    w = w / np.maximum(w.sum(1, keepdims=True), 1e-30)
+    means = np.where(mask[..., None], means, 0.0)
+    covs = np.where(mask[..., None, None], covs, np.eye(2))
+    f32 = lambda a: jnp.asarray(a, jnp.float32)  # noqa: E731
+    return dataclasses.replace(cmap, weights=f32(w), means=f32(means), covs=f32(covs), mask=jnp.asarray(mask)), order
+
+
+# ------------------------------------------------------------------------------------------------ the update
+def _grid_of(online: OnlineMap, config, resolution, radius, origin):
+    """The map's grid (GridSettings; ``min_count``, ``min_speed`` from ``config``). Grid values given explicitly,
+    or set in the configuration's ``[grid]`` table, must be the map's: SettingsError naming both grids."""
+    from bayes_cliff import config as config_mod
+    from bayes_cliff.maps.fit import settings
+
+    cmap, st = online.map, online.stats
+    base = settings(config).grid
+    have = {"resolution": float(cmap.resolution), "radius": float(cmap.radius),
+            "origin_x": float(st.origin[0]), "origin_y": float(st.origin[1])}
+    raw = (config_mod.load(config) if isinstance(config, str) else (config or {})).get("grid", {})
+    asked = {name: raw[name] for name in have if name in raw}
+    given = {"resolution": resolution, "radius": radius,
+             "origin_x": None if origin is None else origin[0], "origin_y": None if origin is None else origin[1]}
+    asked.update({name: v for name, v in given.items() if v is not None})
+    if any(abs(float(v) - have[name]) > 1e-9 for name, v in asked.items()):
+        new = {**have, **{n: float(v) for n, v in asked.items()}}
+
+        def fmt(g):
+            return (f"resolution {g['resolution']:g} m, radius {g['radius']:g} m, origin ({g['origin_x']:g}, "
+                    f"{g['origin_y']:g}) m")
+
+        raise SettingsError(f"the new data's grid ({fmt(new)}) is not the map's ({fmt(have)}): an update must use "
+                            "the map's grid (refit on one grid to combine them)")
+    return dataclasses.replace(base, **have)
+
+
+def map_keys(cmap: CliffMap, grid) -> np.ndarray:
+    """Cell keys of the map's locations on ``grid``; SettingsError if a location is off the grid."""
+    c = np.asarray(cmap.centres, np.float64)
+    i = np.round((c[:, 0] - grid.origin_x) / grid.resolution)
+    j = np.round((c[:, 1] - grid.origin_y) / grid.resolution)
+    off = np.abs(np.stack([i, j], -1) * grid.resolution + [grid.origin_x, grid.origin_y] - c).max(initial=0)
+    if off > 1e-3 * grid.resolution:
+        raise SettingsError(f"the map's locations are not on its grid (resolution {grid.resolution:g} m, origin "
+                            f"({grid.origin_x:g}, {grid.origin_y:g}) m; off by up to {off:.3g} m)")
+    return encode(i.astype(np.int64), j.astype(np.int64))
+
+
+def _batch_cells(members, keys, grid) -> RaggedCells:
+    """The moving samples of the batch in the cells ``keys`` (sorted), canonical order within a cell."""
+    pos = np.searchsorted(keys, members.keys)
+    hit = (pos < len(keys)) & (keys[np.minimum(pos, len(keys) - 1)] == members.keys)
+    values, cell = members.values[hit], pos[hit]
+    order = np.lexsort((values[:, 1], values[:, 0], cell))
+    counts = np.bincount(cell, minlength=len(keys)).astype(np.int64)
+    return RaggedCells(centres_of(keys, grid), values[order], np.r_[0, np.cumsum(counts)].astype(np.int64), counts,
+                       np.ones(len(keys), np.float32), np.ones(len(keys), np.float32), float(grid.resolution),
+                       float(grid.radius if grid.radius is not None else grid.resolution))
+
+
+def update(online: OnlineMap, trajectories, *, decay: float = DEFAULT_DECAY, key: jax.Array | None = None,
+           config=None, priors=None, resolution: float | None = None, radius: float | None = None, origin=None,
+           max_iter: int = 200, tol: float | None = None, progress: bool = False) -> OnlineMap:
+    """Update a map with a new batch of trajectories from its sufficient statistics (module docstring).
+
+    :param online: an :class:`~bayes_cliff.maps.mapstats.OnlineMap` (``bc.fit(..., return_stats=True)``,
+        :func:`bayes_cliff.maps.io.read_online`, or an earlier update).
+    :param trajectories: the new batch (Trajectories or a dict of flat ``x``, ``y``, ``heading``, ``speed``).
+    :param decay: forgetting factor in (0, 1] applied to everything the map has seen before this batch.
+    :param key: ``jax.random`` key for the k-means++ start of new cells (required).
+    :param config: model configuration ([grid] min_count/min_speed, [priors], [fit]); ``resolution``,
+        ``radius``, ``origin``: only to check that the batch is meant for the map's grid.
+    :param max_iter: most stepwise-EM iterations; ``tol``: relative change of the objective to stop (default
+        the ``[fit] tol``).
+    :returns: the updated :class:`OnlineMap` (the input is not changed).
+    """
+    from bayes_cliff.maps.fit import resolve
+
+    if isinstance(online, CliffMap):
+        raise SettingsError("this map carries no sufficient statistics: refit with bc.fit(..., return_stats=True) "
+                            "or read a map written by `bayes-cliff fit --out MAP.nc` with bc.maps.io.read_online")
+    if not isinstance(online, OnlineMap):
+        raise SettingsError(f"update needs an OnlineMap (map + statistics), got {type(online).__name__}")
+    online.check()
+    if not 0 < decay <= 1:
+        raise SettingsError(f"decay must be in (0, 1] (got {decay})")
+    if key is None:
+        raise SettingsError("update needs a jax.random key (key=jax.random.key(seed))")
+    grid = _grid_of(online, config, resolution, radius, origin)
+    _, priors, fset, _ = resolve(config, priors=priors, engine="em")
+    tol = fset.tol if tol is None else float(tol)
+    obs = trajectories.observations() if hasattr(trajectories, "observations") else trajectories
+    members = gather_members(obs, grid) if len(obs["x"]) else None
+    if members is None or len(members.cell_keys) == 0:
+        warnings.warn("update: the new batch has no observation in any cell; the map is unchanged", DataWarning,
+                      stacklevel=2)
+        return online
+    cmap, stats = online.map, online.stats.scaled(decay)
+    keys = map_keys(cmap, grid)
+    pos = np.searchsorted(keys, members.cell_keys)
+    in_map = (pos < len(keys)) & (keys[np.minimum(pos, len(keys) - 1)] == members.cell_keys)
+    stats = stats._replace(count=stats.count.copy(), samples=stats.samples.copy())
+    np.add.at(stats.count, pos[in_map], members.moving[in_map])
+    np.add.at(stats.samples, pos[in_map], members.samples[in_map])
+    visit = np.unique(pos[in_map & (members.moving > 0)])
+    parts = [(keys, cmap, stats)]
+    if len(visit):
+        cells = _batch_cells(members, keys[visit], grid)
+        old = stats.take(visit)._replace(count=stats.count[visit] - cells.counts)
+        new_map, new_stats, _ = update_visited(cells, cmap.take(visit), old, priors, fset, max_iter=max_iter, tol=tol)
+        parts[0] = (keys, _put(cmap, visit, new_map), _put_stats(stats, visit, new_stats))
+    fresh = ~in_map & (members.moving >= grid.min_count)
+    if fresh.any():
+        fkeys = members.cell_keys[fresh]
+        cells = _batch_cells(members, fkeys, grid)
+        cells = cells._replace(motion_ratio=(members.moving[fresh] / members.samples[fresh]).astype(np.float32))
+        fitted = fit_cells(cells, members.samples[fresh], priors, fset, key, progress=progress,
+                           origin=(grid.origin_x, grid.origin_y))
+        parts.append((map_keys(fitted.map, grid), fitted.map, fitted.stats))
+    k = max(p[1].n_components for p in parts)
+    parts = [(keys_, *_pad_components(m, st, k)) for keys_, m, st in parts]
+    return _assemble(parts, online.stats.updates + 1)
+
+
+def _pad_components(cmap: CliffMap, stats: MapStats, k: int) -> tuple[CliffMap, MapStats]:
+    """Both with ``k`` component slots (extra slots dead)."""
+    extra = k - cmap.n_components
+    if extra <= 0:
+        return cmap, stats
+    c = cmap.n_locations
+    z = lambda a, *tail: np.concatenate([np.asarray(a), np.zeros((c, extra, *tail), np.asarray(a).dtype)], 1)  # noqa: E731
+    eye = np.broadcast_to(np.eye(2, dtype=np.float32), (c, extra, 2, 2))
+    cmap = dataclasses.replace(cmap, weights=jnp.asarray(z(cmap.weights)), means=jnp.asarray(z(cmap.means, 2)),
+                               covs=jnp.asarray(np.concatenate([np.asarray(cmap.covs), eye], 1)),
+                               mask=jnp.asarray(z(cmap.mask)))
+    return cmap, stats._replace(n=z(stats.n), s1=z(stats.s1, 2), s2=z(stats.s2, 2, 2))
+
+
+def _put(cmap: CliffMap, idx, part: CliffMap) -> CliffMap:
+    f = {}
+    for name in ("weights", "means", "covs", "mask"):
+        a = np.array(getattr(cmap, name))
+        a[idx] = np.asarray(getattr(part, name))
+        f[name] = jnp.asarray(a)
+    return dataclasses.replace(cmap, **f)
+
+
+def _put_stats(stats: MapStats, idx, part: MapStats) -> MapStats:
+    n, s1, s2 = stats.n.copy(), stats.s1.copy(), stats.s2.copy()
+    n[idx], s1[idx], s2[idx] = part.n, part.s1, part.s2
+    return stats._replace(n=n, s1=s1, s2=s2)
+
+
+def _assemble(parts, updates: int) -> OnlineMap:
+    """One map (cells in key order) from (keys, map, stats) parts; ratios and counts from the effective counts."""
+    keys = np.concatenate([p[0] for p in parts])
+    joined = concat_online([OnlineMap(p[1], p[2]) for p in parts])
+    order = np.argsort(keys, kind="stable")
+    cmap, stats = joined.map.take(order), joined.stats.take(order)
+    count = stats.count
+    cmap = dataclasses.replace(
+        cmap, observation_ratio=jnp.asarray(count / max(count.max(initial=0), 1e-30), jnp.float32),
+        motion_ratio=jnp.asarray(count / np.maximum(stats.samples, 1e-30), jnp.float32),
+        counts=jnp.asarray(np.round(count), jnp.int32))
+    return OnlineMap(cmap, stats._replace(updates=updates))

@@ -1,0 +1,119 @@
+"""Online updates from sufficient statistics: fixed points, new / visited / untouched cells, bad input."""
+
+from __future__ import annotations
+
+import warnings
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import bayes_cliff as bc
+from bayes_cliff.errors import DataWarning, InputError, SettingsError
+from bayes_cliff.maps.em import EMParams, PriorArrays, SuffStats, m_step
+from bayes_cliff.maps.fit import GridSettings
+from bayes_cliff.maps.io import read_online, write
+from bayes_cliff.maps.priors import Priors
+from bayes_cliff.maps.score import score
+from bayes_cliff.maps.update import recentre, update
+
+
+@pytest.fixture(scope="module")
+def halves():
+    tr = bc.synthetic.simulate(80, jax.random.key(5)).trajectories
+    ids = tr.person_ids
+    return tr.select(ids[:40]), tr.select(ids[40:])
+
+
+#: K fixed: an update keeps a visited cell's components (it cannot add one that a per-cell BIC choice removed)
+FIXED = {"fit": {"select": "fixed"}}
+
+
+@pytest.fixture(scope="module")
+def online(halves):
+    return bc.fit(halves[0], key=jax.random.key(0), return_stats=True, progress=False, config=FIXED)
+
+
+def test_stored_statistics_are_a_fixed_point(online):
+    """One M-step from a converged map's statistics returns (nearly) the map: they are its E-step statistics."""
+    m, st = online.map, online.stats
+    f = lambda a: jnp.asarray(a, jnp.float32)  # noqa: E731
+    params = EMParams(m.weights, m.means, m.covs, m.mask)
+    stats = SuffStats(f(st.n), f(st.s1), f(st.s2), jnp.zeros(m.n_locations), f(st.count))
+    new = m_step(stats, params, PriorArrays.of(Priors()))
+    big = np.asarray(m.counts) > 50
+    assert np.abs(np.asarray(new.means) - np.asarray(m.means))[big].max() < 0.02
+    np.testing.assert_allclose(st.n.sum(1), st.count, rtol=1e-4)
+
+
+def test_recentre_is_exact():
+    rng = np.random.default_rng(0)
+    d = rng.normal(size=(50, 2))
+    mu0, mu1 = np.array([0.3, 1.0]), np.array([0.5, 0.8])
+    n, s1, s2 = np.float64(50), d.sum(0), d.T @ d
+    s1n, s2n = recentre(n, s1, s2, mu0, mu1)
+    e = d - (mu1 - mu0)
+    np.testing.assert_allclose(s1n, e.sum(0), atol=1e-12)
+    np.testing.assert_allclose(s2n, e.T @ e, atol=1e-12)
+
+
+def test_update_keeps_untouched_fits_new_and_tracks_refit(halves, online):
+    a, b = halves
+    up = update(online, b, key=jax.random.key(1), decay=1.0, config=FIXED)
+    assert up.stats.updates == 1 and up.map.n_locations >= online.map.n_locations
+    # untouched cells (no sample of b) keep their mixtures exactly
+    from bayes_cliff.maps.stream import gather_members
+    from bayes_cliff.maps.update import map_keys
+
+    grid = GridSettings()
+    seen = gather_members(b.observations(), grid).cell_keys
+    old_keys, new_keys = map_keys(online.map, grid), map_keys(up.map, grid)
+    untouched = ~np.isin(old_keys, seen)
+    pos = np.searchsorted(new_keys, old_keys[untouched])
+    assert untouched.any()
+    np.testing.assert_array_equal(np.asarray(up.map.means)[pos], np.asarray(online.map.means)[untouched])
+    # effective counts add up; the update is close to a refit on both halves (held-out: the same data here)
+    whole = bc.Trajectories.concat([a, b])
+    refit = bc.fit(whole, key=jax.random.key(0), progress=False, config=FIXED)
+    s_up, s_re = score(up.map, whole), score(refit, whole)
+    assert s_up["loglik_mean"] > s_re["loglik_mean"] - 0.05
+
+
+def test_decay_weights_old_data(online, halves):
+    up = update(online, halves[1], key=jax.random.key(1), decay=0.5)
+    grid = GridSettings()
+    from bayes_cliff.maps.update import map_keys
+
+    k_old, k_new = map_keys(online.map, grid), map_keys(up.map, grid)
+    pos = np.searchsorted(k_new, k_old)
+    assert np.all(up.stats.count[pos] >= 0.5 * online.stats.count - 1e-9)
+    assert np.all(up.stats.count[pos] <= 0.5 * online.stats.count + 1e-9 + up.stats.count[pos])
+
+
+def test_netcdf_round_trip_and_missing_statistics(tmp_path, online):
+    write(online, tmp_path / "m.nc")
+    back = read_online(tmp_path / "m.nc")
+    np.testing.assert_array_equal(back.stats.n, online.stats.n)
+    np.testing.assert_array_equal(np.asarray(back.map.means), np.asarray(online.map.means))
+    write(online.map, tmp_path / "plain.nc")
+    with pytest.raises(InputError, match="no sufficient statistics.*refit"):
+        read_online(tmp_path / "plain.nc")
+    with pytest.raises(SettingsError, match="no sufficient statistics"):
+        update(online.map, {"x": [0.0], "y": [0.0], "heading": [0.0], "speed": [1.0]}, key=jax.random.key(0))
+
+
+def test_other_grid_is_refused_naming_both(online, halves):
+    with pytest.raises(SettingsError, match=r"resolution 0.5 m.*not the map's \(resolution 1 m"):
+        update(online, halves[1], key=jax.random.key(0), resolution=0.5)
+    with pytest.raises(SettingsError, match=r"origin \(0.25, 0\) m.*origin \(0, 0\) m"):
+        update(online, halves[1], key=jax.random.key(0), config={"grid": {"origin_x": 0.25}})
+
+
+def test_empty_batch_leaves_the_map_unchanged(online):
+    empty = {c: np.zeros(0) for c in ("x", "y", "heading", "speed")}
+    with warnings.catch_warnings(record=True) as w:
+        warnings.simplefilter("always")
+        out = update(online, empty, key=jax.random.key(0))
+    assert out is online
+    assert any(issubclass(x.category, DataWarning) and "unchanged" in str(x.message) for x in w)
