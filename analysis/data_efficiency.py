@@ -150,9 +150,10 @@ def run(ctx: Context) -> StageResult:
         f"{100 * alive.iloc[-1]:.0f}% with N = {alive.index[-1]} (the LSTM and CVM always run to the horizon), so "
         f"at {s.horizon:g} s CLiFF-LHMP's mean is over the ~{people_of('cliff'):.0f} people with a live rollout "
         f"there and the LSTM's over ~{people_of('lstm'):.0f} (the paper's protocol; compare the horizon figure). "
-        f"LSTM: hidden {lstm_s.hidden_size}, Adam lr {lstm_s.learning_rate:g}, batch {lstm_s.batch_size}, at most "
-        f"{lstm_s.max_steps} steps with early stopping on 10% held-out tracks (patience {lstm_s.patience} x "
-        f"{lstm_s.eval_every} steps), the same budget for every N."
+        f"LSTM: hidden {lstm_s.hidden_size}, Adam lr {lstm_s.learning_rate:g} ({lstm_s.lr_schedule} schedule), batch "
+        f"{lstm_s.batch_size}, trained until the smoothed loss on {100 * lstm_s.val_fraction:g}% held-out training "
+        f"tracks stops improving (patience {lstm_s.patience} x {lstm_s.eval_every} steps; {lstm_s.max_steps} steps is "
+        "only a safety budget), the same rule for every N; how each training ended: the LSTM training section."
     )
     return StageResult(
         name="data_efficiency", title=TITLE, text=text,

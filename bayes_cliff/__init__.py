@@ -27,6 +27,7 @@ _EXPORTS = {
     "read_map": ("maps.io", "read"),
     "write_map": ("maps.io", "write"),
     "fit": ("maps.fit", "fit"),
+    "update": ("maps.update", "update"),
     "predict": ("prediction.methods", "predict"),
     "evaluate": ("evaluation.metrics", "evaluate"),
     "Predictions": ("prediction.predictions", "Predictions"),
@@ -36,6 +37,7 @@ _EXPORTS = {
     "plot": ("plot", None),
     "synthetic": ("data.synthetic", None),
     "lstm": ("prediction.lstm", None),
+    "evaluation": ("evaluation", None),
 }
 
 __all__ = sorted(_EXPORTS) + ["__version__"]

@@ -19,6 +19,10 @@ def add_arguments(parser) -> None:
     parser.add_argument("--horizons", metavar="S,S,...",
                         help="report horizons [s] (default: the preset's, or every whole second)")
     parser.add_argument("--mode", choices=MODES, help="scoring rules (default: the predictions')")
+    parser.add_argument("--protocol", choices=("paper", "complete"), default="paper",
+                        help="paper: a stopped rollout is scored up to its last point (the paper's rule, default); "
+                             "complete: every person whose track reaches the horizon, every sample, a stopped "
+                             "rollout held at its last position")
     common.add_json(parser, help="print the rows as one line of JSON")
 
 
@@ -40,7 +44,7 @@ def run(args) -> int:
     horizons = _horizons(args.horizons)
     pred = Predictions.read_parquet(args.pred)
     tr = read(args.data, args.format)
-    table = evaluate(pred, tr, horizons=horizons, mode=args.mode)
+    table = evaluate(pred, tr, horizons=horizons, mode=args.mode, protocol=args.protocol)
     with atomic_path(args.out) as tmp:
         table.to_csv(tmp, index=False, float_format="%.6g")
     if args.json:

@@ -12,6 +12,7 @@ HELP = "predict every track of a dataset with CLiFF-LHMP (a map), CVM or the LST
 
 def add_arguments(parser) -> None:
     parser.add_argument("--map", metavar="MAP", help="CLiFF map (.csv reference format or .nc); required for cliff")
+    common.add_map_format(parser)
     common.add_dataset(parser)
     common.add_out(parser, metavar="PRED.parquet", help="predictions file to write")
     parser.add_argument("--method", default="cliff", choices=("cliff", "cvm", "lstm"), help="default: cliff")
@@ -68,11 +69,12 @@ def run(args) -> int:
     from bayes_cliff.maps import io as map_files
     from bayes_cliff.prediction.methods import predict
 
-    with tqdm(total=4, desc="predict", unit="stage", file=sys.stderr, leave=False) as bar:
+    quiet = getattr(args, "quiet", False)
+    with tqdm(total=4, desc="predict", unit="stage", file=sys.stderr, leave=False, disable=quiet) as bar:
         model = None
         if args.method == "cliff":
             bar.set_postfix_str("reading map")
-            model = map_files.read(args.map)
+            model = map_files.read(args.map, map_format=getattr(args, "map_format", "auto"))
         elif args.method == "lstm":
             model = args.weights
         bar.update()
@@ -81,7 +83,7 @@ def run(args) -> int:
         bar.update()
         bar.set_postfix_str(f"{args.method} rollouts")
         pred = predict(model, tr, method=args.method, mode=args.mode, preset=args.preset, settings=settings,
-                       key=jax.random.key(args.seed), progress=True)
+                       key=jax.random.key(args.seed), progress=not quiet)
         pred.ds.attrs["seed"] = int(args.seed)
         bar.update()
         bar.set_postfix_str("writing")

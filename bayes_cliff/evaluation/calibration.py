@@ -18,6 +18,8 @@ Two places use it:
 
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
 import pandas as pd
 
@@ -82,6 +84,23 @@ def sample_levels(pts, q, truth, floor: float = 0.1) -> tuple[np.ndarray, np.nda
     r_t = np.hypot(*(truth - mean).T)
     radius_u = ((r_s < r_t[:, None]) & q).sum(1) / nk
     return hdr_u, radius_u
+
+
+def radius_cover(pts, q, truth, level: float) -> np.ndarray:
+    """(P,) 1.0 where the truth (P, 2) lies within the ``level`` radius of the counted samples ``pts`` (P, S, 2)
+    (``q`` (P, S)): the radius around their centroid that holds ``level`` of them (``np.quantile``, linear
+    interpolation, of the samples' distances to the centroid; a truth on the circle counts as inside), else 0.0;
+    NaN for a person with fewer than 2 counted samples (a point forecast has no radius)."""
+    pts, q, truth = np.asarray(pts, np.float64), np.asarray(q, bool), np.asarray(truth, np.float64)
+    n = q.sum(1)
+    w = q / np.maximum(n, 1)[:, None]
+    centre = (w[..., None] * pts).sum(1)
+    d = np.where(q, np.hypot(*(pts - centre[:, None]).transpose(2, 0, 1)), np.nan)
+    with warnings.catch_warnings():  # all-NaN rows (no counted sample) give NaN, as wanted
+        warnings.simplefilter("ignore", RuntimeWarning)
+        r = np.nanquantile(d, level, axis=1) if d.shape[1] else np.full(len(d), np.nan)
+    inside = (np.hypot(*(truth - centre).T) <= r + 1e-9).astype(np.float64)
+    return np.where(n > 1, inside, np.nan)
 
 
 def coverage_levels(pred, trajectories, min_samples: int = 5, floor: float = 0.1) -> pd.DataFrame:

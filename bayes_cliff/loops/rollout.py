@@ -1,7 +1,8 @@
 """Plain-Python references of the CLiFF-LHMP rollout, for tests and benchmarks only (slow, obviously correct).
 
 :func:`rollout_loop` is :func:`bayes_cliff.prediction.rollout.rollout` one particle and one step at a time with
-numpy's sampler and a dense distance check; :func:`neighbours_dense` is the brute-force neighbour test that
+numpy's sampler and a dense distance check (the reference step), :func:`rollout_loop_lasting` the same for the
+default mode's step; :func:`neighbours_dense` is the brute-force neighbour test that
 :class:`bayes_cliff.prediction.neighbours.GridIndex` is checked against.
 """
 
@@ -75,4 +76,102 @@ def rollout_loop(rng: np.random.Generator, xy0, speed0, heading0, cmap: CliffMap
                 last = rec
                 if alive:
                     pos = pos + speed * np.array([math.cos(heading), math.sin(heading)]) * dt
+    return out
+
+
+def _map_arrays(cmap: CliffMap):
+    """Host arrays of a map for the loops: centres, ratio, and per draw weights, means, Cholesky factors."""
+    from bayes_cliff.maps.cliffmap import repair_covariances
+
+    lead = (lambda a: np.asarray(a, np.float64)) if cmap.n_draws is not None else (
+        lambda a: np.asarray(a, np.float64)[None])
+    weights, means, covs, mask = lead(cmap.weights), lead(cmap.means), lead(cmap.covs), lead(cmap.mask) > 0
+    weights = np.where(mask, weights, 0.0)
+    covs, _ = repair_covariances(np.where(mask[..., None, None], covs, np.eye(2)), floor=1e-14)
+    return (np.asarray(cmap.centres, np.float64), np.asarray(cmap.observation_ratio, np.float64), weights, means,
+            np.linalg.cholesky(covs))
+
+
+def _pick_location(centres, ratio, pos, radius_sq):
+    """The reference loop's location (highest observation ratio, its tie quirk), or None off the map."""
+    near = np.flatnonzero(((centres - pos) ** 2).sum(1) < radius_sq)
+    best = None
+    for j in near:
+        if best is None or not ratio[best] or ratio[j] > ratio[best]:
+            best = j
+    return best
+
+
+def _lasting_candidate(rng, w, means, tril, heading, speed, z, *, beta, dt, par, r):
+    """One try of the default step for one particle: (heading, speed, z) of the candidate."""
+    wrap = lambda a: math.atan2(math.sin(a), math.cos(a))  # noqa: E731
+    logits = np.full(len(w), -np.inf)
+    for c in np.flatnonzero(w > 0):  # responsibility: weight x density of the current (θ, ρ)
+        a, b, cc = tril[c, 0, 0], tril[c, 1, 0], tril[c, 1, 1]
+        z1 = wrap(heading - means[c, 0]) / a
+        z2 = (speed - means[c, 1] - b * z1) / cc
+        logits[c] = math.log(w[c]) - 0.5 * (z1 * z1 + z2 * z2) - math.log(a) - math.log(cc)
+    if par["component"] != "responsibility" or not np.isfinite(logits).any():
+        logits = np.where(w > 0, np.log(np.where(w > 0, w, 1.0)), -np.inf)
+    p = np.exp(logits - logits.max())
+    comp = rng.choice(len(w), p=p / p.sum())
+    eps = rng.standard_normal(2)
+    turn = rng.standard_normal() * par["heading_sd"] * math.sqrt(dt)
+    accel = rng.standard_normal() * par["speed_sd"] * math.sqrt(dt)
+    turn += rng.standard_normal() * par["search_sd"] * r / max(par["tries"] - 1, 1)
+    zc = par["memory"] * z + math.sqrt(1.0 - par["memory"] ** 2) * eps
+    theta_s, rho_s = means[comp] + tril[comp] @ zc
+    dd = (theta_s % TWO_PI) - heading
+    delta = abs(math.atan2(math.sin(dd), math.cos(dd)))
+    lam = math.exp(-beta * delta**2) if delta > 0 else 1.0
+    h = (heading + math.atan2(lam * math.sin(dd), (1 - lam) + lam * math.cos(dd)) + turn) % TWO_PI
+    sp = max(speed + par["speed_pull"] * (max(rho_s, 0.0) - speed) + accel, 0.0)
+    return h, sp, zc
+
+
+def rollout_loop_lasting(rng: np.random.Generator, xy0, speed0, heading0, cmap: CliffMap, *, n_steps: int,
+                         samples: int, dt: float, beta: float, radius_sq: float, par: dict):
+    """The default mode's rollout (:func:`bayes_cliff.prediction.rollout.lasting_step`) one person, step and
+    particle at a time: ``par`` has the :class:`~bayes_cliff.prediction.rollout.Lasting` fields as floats
+    (``speed_pull`` and ``memory`` per step) plus ``component``, ``tries``, ``resample``. Same outputs as
+    :func:`rollout`; the same distribution, not the same draws (numpy's sampler)."""
+    from bayes_cliff.prediction.rollout import PACE_MAX
+
+    centres, ratio, weights, means, tril = _map_arrays(cmap)
+    on_map = lambda q: bool((((centres - q) ** 2).sum(1) < radius_sq).any())  # noqa: E731
+    xy0, speed0, heading0 = (np.asarray(a, np.float64) for a in (xy0, speed0, heading0))
+    out = {k: np.zeros((len(speed0), samples, n_steps)) for k in ("x", "y", "heading")}
+    out["alive"] = np.zeros((len(speed0), samples, n_steps), bool)
+    for i in range(len(speed0)):
+        pos = np.repeat(xy0[i][None], samples, 0)
+        last, heading, alive = pos.copy(), np.full(samples, heading0[i] % TWO_PI), np.ones(samples, bool)
+        speed = np.array([speed0[i] * min(max(1 + par["pace_sd"] * rng.standard_normal(), 0.0), PACE_MAX)
+                          for _ in range(samples)])
+        z = rng.standard_normal((samples, 2))
+        for k in range(n_steps):
+            nxt, stays = pos.copy(), np.zeros(samples, bool)
+            for s in range(samples):
+                loc = _pick_location(centres, ratio, pos[s], radius_sq) if alive[s] else None
+                alive[s] = loc is not None
+                if not alive[s]:
+                    continue
+                d = s % weights.shape[0]
+                first = None
+                for r in range(par["tries"]):
+                    h, sp, zc = _lasting_candidate(rng, weights[d, loc], means[d, loc], tril[d, loc], heading[s],
+                                                   speed[s], z[s], beta=beta, dt=dt, par=par, r=r)
+                    cand = pos[s] + sp * np.array([math.cos(h), math.sin(h)]) * dt
+                    first = first or (h, sp, zc)
+                    if on_map(cand):
+                        nxt[s], stays[s], first = cand, True, (h, sp, zc)
+                        break
+                heading[s], speed[s], z[s] = first
+            if par["resample"] and stays.any():
+                for s in np.flatnonzero(alive & ~stays):  # resample from the survivors (their new states)
+                    j = rng.choice(np.flatnonzero(stays))
+                    nxt[s], heading[s], speed[s], z[s] = nxt[j], heading[j], speed[j], z[j]
+            last = np.where(alive[:, None], pos, last)
+            out["x"][i, :, k], out["y"][i, :, k] = last[:, 0], last[:, 1]
+            out["heading"][i, :, k], out["alive"][i, :, k] = heading, alive
+            pos = np.where(alive[:, None], nxt, pos)
     return out

@@ -10,6 +10,7 @@ prediction (alive all False), counted in a DataWarning.
 
 from __future__ import annotations
 
+import math
 import warnings
 
 import jax
@@ -18,7 +19,7 @@ import numpy as np
 
 from bayes_cliff.errors import DataWarning
 from bayes_cliff.prediction.predictions import Predictions
-from bayes_cliff.prediction.rollout import RolloutMap, prepare_map, rollout
+from bayes_cliff.prediction.rollout import Lasting, RolloutMap, prepare_map, rollout
 from bayes_cliff.prediction.selection import Starts
 from bayes_cliff.prediction.settings import PredictSettings, Rules
 
@@ -32,8 +33,24 @@ def cliff_attrs(cmap, s: PredictSettings, rules: Rules) -> tuple[dict, float]:
     radius_sq = r if rules.squared_radius else r * r
     attrs = dict(samples=int(s.samples), beta=float(s.beta), radius=r, radius_sq=radius_sq, select=rules.select,
                  speed_rule=rules.speed_rule, map_draws=int(cmap.n_draws or 0),
-                 posterior_rule="sample s uses draw s mod D" if cmap.n_draws else "")
+                 posterior_rule="sample s uses draw s mod D" if cmap.n_draws else "", step=rules.step)
+    if rules.step == "lasting":
+        attrs.update(component=rules.component, resample=bool(rules.resample), speed_pull=float(s.speed_pull),
+                     heading_sd=float(s.heading_sd), speed_sd=float(s.speed_sd), pace_sd=float(s.pace_sd),
+                     search_sd=float(s.search_sd), memory_s=float(s.memory_s), tries=int(s.tries))
     return attrs, radius_sq
+
+
+def lasting_of(s: PredictSettings, rules: Rules) -> Lasting | None:
+    """The default mode's step parameters (None for the reference step)."""
+    if rules.step != "lasting":
+        return None
+    pull = 1.0 - (1.0 - float(s.speed_pull)) ** float(s.dt)  # per second -> per step
+    memory = math.exp(-float(s.dt) / float(s.memory_s)) if s.memory_s > 0 else 0.0  # AR(1) coefficient per step
+    return Lasting(speed_pull=jnp.float32(pull), heading_sd=jnp.float32(s.heading_sd),
+                   speed_sd=jnp.float32(s.speed_sd), pace_sd=jnp.float32(s.pace_sd),
+                   search_sd=jnp.float32(s.search_sd), memory=jnp.float32(memory),
+                   component=rules.component, tries=int(s.tries), resample=bool(rules.resample))
 
 
 def predict_cliff(cmap, st: Starts, s: PredictSettings, rules: Rules, attrs: dict, *, key: jax.Array | None,
@@ -42,6 +59,7 @@ def predict_cliff(cmap, st: Starts, s: PredictSettings, rules: Rules, attrs: dic
     protocol's record) is completed with the method's settings."""
     attrs = dict(attrs)
     n_max = st.t.shape[1]
+    lasting = None
     if method == "cvm":
         n_samples, rmap = 1, None
         attrs.update(samples=1, beta=float(s.beta))
@@ -51,8 +69,9 @@ def predict_cliff(cmap, st: Starts, s: PredictSettings, rules: Rules, attrs: dic
         attrs.update(extra)
         rmap = prepare_map(cmap, radius_sq, rules.select)
         n_samples = int(s.samples)
+        lasting = lasting_of(s, rules)
     out = rollout_batches(key, st, rmap, n_max=n_max, n_samples=n_samples, dt=float(s.dt), beta=float(s.beta),
-                          speed_rule=rules.speed_rule, progress=progress, batch_people=batch_people)
+                          speed_rule=rules.speed_rule, progress=progress, batch_people=batch_people, lasting=lasting)
     alive = out["alive"] & (np.arange(n_max)[None, None, :] < st.n_steps[:, None, None])
     if method == "cliff":
         outside = ~alive[:, :, 0].any(1)
@@ -67,7 +86,7 @@ def predict_cliff(cmap, st: Starts, s: PredictSettings, rules: Rules, attrs: dic
 
 def rollout_batches(key, st: Starts, rmap: RolloutMap | None, *, n_max: int, n_samples: int, dt: float,
                     beta: float, speed_rule: str, progress: bool = False,
-                    batch_people: int = BATCH_PEOPLE) -> dict:
+                    batch_people: int = BATCH_PEOPLE, lasting: Lasting | None = None) -> dict:
     """Rollouts in batches of ``batch_people`` people (the last batch padded to the same shape); batch i uses
     ``fold_in(key, i)`` when there are several. Returns host arrays ``x, y, heading, alive`` (P, S, T)."""
     p = len(st.person_ids)
@@ -89,6 +108,6 @@ def rollout_batches(key, st: Starts, rmap: RolloutMap | None, *, n_max: int, n_s
         k = key if n_batches == 1 else jax.random.fold_in(key, i)
         o = rollout(k, jnp.asarray(take(st.xy), jnp.float32), jnp.asarray(take(st.speed), jnp.float32),
                     jnp.asarray(take(st.heading), jnp.float32), rmap, n_steps=n_max, samples=n_samples,
-                    dt=dt, beta=beta, speed_rule=speed_rule)
+                    dt=dt, beta=beta, speed_rule=speed_rule, lasting=lasting)
         outs.append({k2: np.asarray(v)[: sl.stop - sl.start] for k2, v in o.items()})
     return {k: np.concatenate([o[k] for o in outs]) for k in outs[0]}

@@ -47,7 +47,9 @@ from bayes_cliff.maps.cliffmap import CliffMap, repair_covariances
 from bayes_cliff.prediction.neighbours import GridIndex, bucket
 
 SELECT_RULES = ("ratio", "nearest")
-SPEED_RULES = ("observed", "sampled", "blend")
+#: largest pace factor of the default mode (a particle walks at most this much faster than observed)
+PACE_MAX = 2.0
+SPEED_RULES = ("observed", "sampled", "blend", "pull")
 
 
 # ------------------------------------------------------------------------------------------------ map for rollouts
@@ -133,7 +135,12 @@ def select_location(rmap: RolloutMap, xy: jax.Array):
     ``"ratio"`` follows the reference loop exactly: the first neighbour (in location order) with the largest
     observation ratio; if that largest ratio is 0, the last neighbour (its ``not max_ratio`` test).
     """
-    cand, valid, d2 = rmap.index.query(rmap.centres, xy, rmap.radius_sq)
+    return pick_location(rmap, *rmap.index.query(rmap.centres, xy, rmap.radius_sq))
+
+
+def pick_location(rmap: RolloutMap, cand, valid, d2):
+    """:func:`select_location` from a neighbour query's ``(cand, valid, d2)`` (..., M) (so that a query made for
+    another purpose, e.g. checking a candidate step, is not repeated): (location (...,), found (...,))."""
     found = valid.any(-1)
     m = cand.shape[-1]
     slot = jnp.arange(m)
@@ -166,6 +173,170 @@ def blend_heading(theta, theta_s, beta):
     return jnp.where((out >= TWO_PI) | (out <= 0), 0.0, out), lam
 
 
+# ------------------------------------------------------------------------------------------------ the default step
+@dataclasses.dataclass(frozen=True)
+class Lasting:
+    """Parameters of the default mode's step (:func:`lasting_step`).
+
+    Attributes:
+        speed_pull: () share of the way the speed moves toward the sampled map speed ρ_s each step (0: the
+            observed speed kept, 1: ρ_s).
+        heading_sd: () [rad/√s] standard deviation of a Gaussian turn added to the blended heading each step
+            (site ``"turn"``), scaled by √Δt.
+        pace_sd: () spread of each particle's pace: its start speed is multiplied once by
+            clip(1 + pace_sd · z, 0, :data:`PACE_MAX`), z ~ N(0, 1) (site ``"pace"``): people keep their own,
+            uncertain, speed.
+        speed_sd: () [m/s/√s] standard deviation of a Gaussian change of speed each step (site ``"accel"``), scaled
+            by √Δt; the speed is floored at 0 (a person may slow down to a stop and walk on).
+        component: ``"weight"`` (the reference: Categorical by weight) or ``"responsibility"`` (the posterior
+            responsibility of each component given the particle's current velocity: weight × density) (static).
+        search_sd: () [rad] extra turn of the later tries: try r (0-based) of R adds a turn of standard deviation
+            search_sd · r / (R − 1) (site ``"search"``), so that a particle facing the map's edge looks around it
+            before it gives up (try 0 is the plain draw).
+        memory: () AR(1) coefficient per step of the particle's standardised deviation from its component (z in
+            :func:`lasting_step`; start z ~ N(0, I), site ``"z0"``), in [0, 1): exp(−Δt / τ) for a memory time τ.
+        tries: velocities drawn per particle and step (plate ``"try"``); the first whose next position still has a
+            map location within r_s is taken (static, ≥ 1).
+        resample: a particle none of whose tries stays on the map takes the state of a random particle of the same
+            person that stays (site ``"ancestor"``: sequential Monte Carlo resampling from the survivors) (static).
+    """
+
+    speed_pull: jax.Array
+    heading_sd: jax.Array
+    speed_sd: jax.Array
+    pace_sd: jax.Array
+    search_sd: jax.Array = 0.0
+    memory: jax.Array = 0.0
+    component: str = "responsibility"
+    tries: int = 4
+    resample: bool = True
+
+
+jax.tree_util.register_dataclass(Lasting, data_fields=["speed_pull", "heading_sd", "speed_sd", "pace_sd",
+                                                                  "search_sd", "memory"],
+                                 meta_fields=["component", "tries", "resample"])
+
+
+def _responsibility_logits(rmap: RolloutMap, row, heading, speed):
+    """(N, K) log weight + log density of the particle's velocity (θ, ρ) under each component (θ difference
+    wrapped into [−π, π)); padded components have weight 0 (−inf)."""
+    k = rmap.weights.shape[-1]
+    w = _rows(rmap.weights, row)
+    flat = row[:, None] * k + jnp.arange(k)
+    mt, mr = (rmap.means[..., i].reshape(-1)[flat] for i in range(2))
+    tril = rmap.scale_tril.reshape(-1, 4)
+    a, b, c = (tril[:, i][flat] for i in (0, 2, 3))
+    d1 = jnp.arctan2(jnp.sin(heading[:, None] - mt), jnp.cos(heading[:, None] - mt))
+    d2 = speed[:, None] - mr
+    z1 = d1 / a
+    z2 = (d2 - b * z1) / c
+    loglik = -0.5 * (z1 * z1 + z2 * z2) - jnp.log(a) - jnp.log(c)
+    logw = jnp.where(w > 0, jnp.log(jnp.where(w > 0, w, 1.0)), -jnp.inf)
+    out = logw + loglik
+    return jnp.where(jnp.isfinite(out).any(-1, keepdims=True), out, logw)
+
+
+class InverseCdfCategorical(dist.CategoricalLogits):
+    """A Categorical (by logits) sampled by the inverse CDF: one uniform per draw instead of the Gumbel-max trick's
+    K (the same distribution, a third of the random numbers for K = 3, a twentieth for 20 siblings); a category of
+    probability 0 is never drawn (u ∈ (0, total])."""
+
+    def sample(self, key, sample_shape=()):
+        shape = sample_shape + self.batch_shape
+        c = jnp.cumsum(jax.nn.softmax(self.logits, -1), -1)
+        u = (1.0 - jax.random.uniform(key, shape + (1,))) * c[..., -1:]
+        return (jnp.broadcast_to(c, shape + c.shape[-1:]) < u).sum(-1).astype(jnp.int32)
+
+
+def _ancestors(stays, samples: int):
+    """Site ``"ancestor"``: for each particle, a random particle of the same person (groups of ``samples``) among
+    those that ``stay``; returns (flat index (N,), whether the person had a survivor (N,))."""
+    n = stays.shape[0]
+    g = stays.reshape(-1, samples)
+    has = g.any(-1, keepdims=True)
+    logits = jnp.where(g[:, None, :], 0.0, -jnp.inf)
+    logits = jnp.where(has[:, :, None], logits, 0.0)
+    logits = jnp.broadcast_to(logits, (g.shape[0], samples, samples)).reshape(n, samples)
+    j = numpyro.sample("ancestor", InverseCdfCategorical(logits=logits))
+    base = (jnp.arange(n) // samples) * samples
+    return base + j, jnp.repeat(has[:, 0], samples)
+
+
+def lasting_step(rmap: RolloutMap, par: Lasting, carry, draw, *, dt, beta, samples: int):
+    """One step of the default mode (the scan body of :func:`cliff_program`).
+
+    Location as the mode selects; ``par.tries`` candidate (component, velocity) draws per particle (sites
+    ``"component"``, ``"velocity"``, ``"turn"``, ``"accel"``, ``"search"`` in plates ``"try"`` × ``"particle"``).
+    A candidate velocity is the component's mean plus its Cholesky factor times the particle's standardised
+    deviation z, an AR(1) with coefficient ``par.memory`` (z' = a z + √(1 − a²) ε, ε the ``"velocity"`` site): a
+    particle keeps walking on its side of the flow for a while, so the cloud spreads with the map's own spread
+    (a = 0: a fresh draw every step, as the reference). The heading is blended as the reference does
+    (λ = exp(−β Δ²)) plus a turn, the speed pulled toward ρ_s; the first candidate whose next position keeps a map
+    location within r_s is taken. A particle with none takes a surviving sibling's state (``par.resample``), else
+    waits one step where it is (its position is on the map), turned and with the speed of its first candidate,
+    and draws again at the next step: a default-mode rollout stops only if it starts off the map.
+    """
+    pos, last, heading, speed, alive, z, loc, found = carry
+    n = pos.shape[0]
+    with numpyro.plate("particle", n):
+        alive_now = alive & found  # loc, found: the location of pos, from the previous step's query of the tries
+        row = draw * rmap.weights.shape[1] + loc
+        if par.component == "responsibility":
+            logits = _responsibility_logits(rmap, row, heading, speed)
+        else:
+            w = _rows(rmap.weights, row)
+            logits = jnp.where(w > 0, jnp.log(jnp.where(w > 0, w, 1.0)), -jnp.inf)
+        with handlers.mask(mask=alive_now), numpyro.plate("try", par.tries, dim=-2):
+            comp = numpyro.sample("component", InverseCdfCategorical(logits=logits))
+            mean, tril = _component(rmap, jnp.broadcast_to(row, comp.shape), comp)
+            eps = numpyro.sample("velocity", dist.Normal(0.0, 1.0).expand([2]).to_event(1))
+            # the turn noise (heading_sd √Δt) and try r's search turn (search_sd r / (R − 1)): one Gaussian
+            widen = (jnp.arange(par.tries, dtype=jnp.float32) / max(par.tries - 1, 1))[:, None]
+            turn_sd = jnp.sqrt(par.heading_sd**2 * dt + (par.search_sd * widen) ** 2)
+            turn = numpyro.sample("turn", dist.Normal(0.0, 1.0)) * turn_sd
+            accel = numpyro.sample("accel", dist.Normal(0.0, 1.0)) * par.speed_sd * jnp.sqrt(dt)
+        cand_z = par.memory * z + jnp.sqrt(1.0 - par.memory**2) * eps  # (R, N, 2)
+        v = mean + jnp.einsum("...ij,...j->...i", tril, cand_z)
+        blended, _ = blend_heading(heading, wrap_positive(v[..., 0]), beta)
+        cand_heading = wrap_positive(blended + turn)
+        cand_heading = jnp.where((cand_heading >= TWO_PI) | (cand_heading <= 0), 0.0, cand_heading)
+        cand_speed = jnp.maximum(speed + par.speed_pull * (jnp.maximum(v[..., 1], 0.0) - speed) + accel, 0.0)
+        step_xy = cand_speed[..., None] * jnp.stack([jnp.cos(cand_heading), jnp.sin(cand_heading)], -1) * dt
+        cand_next = pos + step_xy  # (R, N, 2)
+        cand, valid, d2 = rmap.index.query(rmap.centres, cand_next, rmap.radius_sq)  # (R, N, M)
+        ok = valid.any(-1)  # (R, N)
+        first = jnp.argmax(ok, axis=0)
+        chosen = jnp.arange(par.tries)[:, None] == first[None, :]
+        pick = chosen.astype(cand_speed.dtype)
+        # the next position's location from the chosen try's query (the next step does not query again)
+        new_loc, _ = pick_location(rmap, jnp.where(chosen[..., None], cand, 0).sum(0),
+                                   (chosen[..., None] & valid).any(0), jnp.where(chosen[..., None], d2, 0.0).sum(0))
+        nxt = (pick[..., None] * cand_next).sum(0)
+        new_heading = (pick * cand_heading).sum(0)  # an exact pick (one-hot), no circular averaging
+        new_speed = (pick * cand_speed).sum(0)
+        new_z = (pick[..., None] * cand_z).sum(0)
+        stays = alive_now & ok.any(0)
+        if par.resample:
+            anc, has = _ancestors(stays, samples)
+            take = alive_now & ~stays & has
+            nxt = jnp.where(take[:, None], nxt[anc], nxt)
+            new_heading = jnp.where(take, new_heading[anc], new_heading)
+            new_speed = jnp.where(take, new_speed[anc], new_speed)
+            new_z = jnp.where(take[:, None], new_z[anc], new_z)
+            new_loc = jnp.where(take, new_loc[anc], new_loc)
+            stays = stays | take
+        # no candidate stays on the map (and no sibling to copy): wait where it is (on the map) this step
+        nxt = jnp.where((alive_now & ~stays)[:, None], pos, nxt)
+        new_loc = jnp.where(alive_now & ~stays, loc, new_loc)
+    new_heading = jnp.where(alive_now, new_heading, heading)
+    new_speed = jnp.where(alive_now, new_speed, speed)
+    new_z = jnp.where(alive_now[:, None], new_z, z)
+    rec = jnp.where(alive_now[:, None], pos, last)
+    nxt = jnp.where(alive_now[:, None], nxt, pos)
+    new_loc = jnp.where(alive_now, new_loc, loc)
+    return (nxt, rec, new_heading, new_speed, alive_now, new_z, new_loc, alive_now), (rec, new_heading, alive_now)
+
+
 # ------------------------------------------------------------------------------------------------ the program
 def _rows(a, row):
     """``a`` (D, L', K) at flat (draw, location) rows (N,) -> (N, K), by 1-D gathers (fast on CPU)."""
@@ -186,8 +357,9 @@ def _component(rmap: RolloutMap, row, comp):
 
 
 def cliff_program(xy0, speed0, heading0, draw, rmap: RolloutMap | None, *, n_steps: int, dt, beta,
-                  speed_rule: str = "observed"):
-    """The generative program for N particles; ``rmap=None`` gives CVM (no sites).
+                  speed_rule: str = "observed", lasting: Lasting | None = None, samples: int = 1):
+    """The generative program for N particles; ``rmap=None`` gives CVM (no sites). ``lasting``: the default
+    mode's step (:func:`lasting_step`; particles are person-major groups of ``samples``), else the reference's.
 
     Args:
         xy0: (N, 2) start positions [m]; speed0: (N,) [m/s]; heading0: (N,) [rad]; draw: (N,) int32 posterior
@@ -203,6 +375,8 @@ def cliff_program(xy0, speed0, heading0, draw, rmap: RolloutMap | None, *, n_ste
     heading0 = jnp.where((heading0 >= TWO_PI) | (heading0 <= 0), 0.0, heading0)
 
     def step(carry, _):
+        if rmap is not None and lasting is not None:
+            return lasting_step(rmap, lasting, carry, draw, dt=dt, beta=beta, samples=samples)
         pos, last, heading, speed, alive = carry
         if rmap is None:
             alive_now, new_heading, new_speed = alive, heading, speed
@@ -230,7 +404,14 @@ def cliff_program(xy0, speed0, heading0, draw, rmap: RolloutMap | None, *, n_ste
         nxt = jnp.where(alive_now[:, None], pos + move, pos)
         return (nxt, rec, new_heading, new_speed, alive_now), (rec, new_heading, alive_now)
 
+    if rmap is not None and lasting is not None:
+        with numpyro.plate("particle", n):
+            z = numpyro.sample("pace", dist.Normal(0.0, 1.0))
+            z0 = numpyro.sample("z0", dist.Normal(0.0, 1.0).expand([2]).to_event(1))
+        speed0 = speed0 * jnp.clip(1.0 + lasting.pace_sd * z, 0.0, PACE_MAX)
     init = (xy0, xy0, heading0, speed0, jnp.ones(n, bool))
+    if rmap is not None and lasting is not None:
+        init = init + (z0, *select_location(rmap, xy0))
     _, (xy, heading, alive) = scan(step, init, None, length=n_steps)
     numpyro.deterministic("xy", xy)
     numpyro.deterministic("alive", alive)
@@ -239,19 +420,21 @@ def cliff_program(xy0, speed0, heading0, draw, rmap: RolloutMap | None, *, n_ste
 
 @functools.partial(jax.jit, static_argnames=("n_steps", "samples", "speed_rule"))
 def rollout(key, xy0, speed0, heading0, rmap: RolloutMap | None, *, n_steps: int, samples: int, dt, beta,
-            speed_rule: str = "observed"):
+            speed_rule: str = "observed", lasting: Lasting | None = None):
     """Batched rollouts of P people × ``samples`` in one jitted call.
 
     Args:
         key: ``jax.random`` key; xy0 (P, 2) [m], speed0 (P,) [m/s], heading0 (P,) [rad]: start states.
         rmap: :func:`prepare_map` output, or ``None`` for CVM.
+        lasting: the default mode's parameters (:class:`Lasting`), or ``None`` for the reference's step.
     Returns ``dict(x, y (P, S, T) [m], heading (P, S, T) [rad], alive (P, S, T) bool)``.
     """
     p = xy0.shape[0]
     rep = lambda a: jnp.repeat(jnp.asarray(a, jnp.float32), samples, axis=0)  # noqa: E731
     d = 1 if rmap is None else rmap.n_draws
     draw = jnp.tile(jnp.arange(samples, dtype=jnp.int32) % d, p)
-    prog = functools.partial(cliff_program, n_steps=n_steps, dt=dt, beta=beta, speed_rule=speed_rule)
+    prog = functools.partial(cliff_program, n_steps=n_steps, dt=dt, beta=beta, speed_rule=speed_rule,
+                             lasting=lasting, samples=samples)
     xy, heading, alive = handlers.seed(prog, key)(rep(xy0), rep(speed0), rep(heading0), draw, rmap)
     shape = lambda a: jnp.moveaxis(a, 0, -1).reshape(p, samples, n_steps)  # noqa: E731
     return {"x": shape(xy[..., 0]), "y": shape(xy[..., 1]), "heading": shape(heading), "alive": shape(alive)}

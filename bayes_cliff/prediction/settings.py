@@ -30,18 +30,25 @@ class Rules:
     """What a mode does. ``squared_radius``: neighbours at squared distance < r_s (reference) instead of
     distance < r_s; ``select``/``speed_rule``: see :mod:`bayes_cliff.prediction.rollout`; ``per_person_horizon``: the
     reference's min(floor(t_last − t_O), horizon) per person; ``round_errors``: metrics round errors and
-    per-person values to 3 decimals."""
+    per-person values to 3 decimals; ``step``: ``"reference"`` (the published step) or ``"lasting"`` (the default
+    mode's step, :func:`bayes_cliff.prediction.rollout.lasting_step`: ``tries`` draws per step kept on the map, the
+    speed pulled toward the map's, a turn noise); ``component``: ``"weight"`` or ``"responsibility"`` (given the
+    particle's current velocity); ``resample``: particles that would leave the map take a surviving sibling's state
+    (sequential Monte Carlo)."""
 
     squared_radius: bool
     select: str
     speed_rule: str
     per_person_horizon: bool
     round_errors: bool
+    step: str = "reference"
+    component: str = "weight"
+    resample: bool = False
 
 
 MODES = {
-    "default": Rules(squared_radius=False, select="ratio", speed_rule="observed", per_person_horizon=False,
-                     round_errors=False),
+    "default": Rules(squared_radius=False, select="ratio", speed_rule="pull", per_person_horizon=False,
+                     round_errors=False, step="lasting", component="responsibility", resample=True),
     "reference": Rules(squared_radius=True, select="ratio", speed_rule="observed", per_person_horizon=True,
                        round_errors=True),
 }
@@ -52,7 +59,14 @@ class PredictSettings:
     """Rollout settings (units: s, m, 1/rad²). ``observe`` [points], or ``observe_s`` [s] converted with the
     data's rate (round(observe_s · hz), at least 1) when ``observe`` is None; ``radius`` None → the map's
     resolution; ``report_horizons`` [s] are the horizons ``evaluate`` reports by default; a track is standing
-    when a point is less than ``standing_distance`` [m] from the point ``standing_window`` samples later."""
+    when a point is less than ``standing_distance`` [m] from the point ``standing_window`` samples later.
+    Only the default mode's step reads ``speed_pull`` (share of the way toward the map's speed per second, in
+    [0, 1]; per step 1 − (1 − speed_pull)^Δt), ``heading_sd`` [rad/√s] (turn noise), ``speed_sd`` [m/s/√s]
+    (speed noise), ``pace_sd`` (spread of a particle's speed factor), ``search_sd`` [rad] (extra turn of the
+    later tries), ``memory_s`` [s] (memory time of a particle's deviation from its component; 0: none) and
+    ``tries`` (draws per particle and step kept on the map); the defaults are the values picked on the ATC
+    validation split (docs/prediction-modes.md).
+    ``reference`` ignores them."""
 
     observe: int | None = 8
     observe_s: float | None = None
@@ -65,6 +79,13 @@ class PredictSettings:
     report_horizons: tuple[float, ...] | None = None
     standing_distance: float = 1.0
     standing_window: int = 10
+    speed_pull: float = 0.02
+    heading_sd: float = 0.1
+    speed_sd: float = 0.05
+    pace_sd: float = 0.1
+    search_sd: float = 0.7
+    memory_s: float = 0.0
+    tries: int = 8
 
 
 def _rollout_table_fields():
@@ -219,5 +240,19 @@ def check_settings(s: PredictSettings) -> None:
         raise SettingsError(f"predict: min_duration must be >= 0 s, got {s.min_duration}")
     if s.report_horizons is not None and not all(math.isfinite(h) and h > 0 for h in s.report_horizons):
         raise SettingsError(f"predict: report_horizons must be positive [s], got {s.report_horizons}")
+    if not (isinstance(s.speed_pull, int | float) and 0 <= s.speed_pull <= 1):
+        raise SettingsError(f"predict: speed_pull must be a number in [0, 1], got {s.speed_pull}")
+    if not (isinstance(s.heading_sd, int | float) and math.isfinite(s.heading_sd) and s.heading_sd >= 0):
+        raise SettingsError(f"predict: heading_sd must be a finite number >= 0 [rad/sqrt(s)], got {s.heading_sd}")
+    if not (isinstance(s.speed_sd, int | float) and math.isfinite(s.speed_sd) and s.speed_sd >= 0):
+        raise SettingsError(f"predict: speed_sd must be a finite number >= 0 [m/s/sqrt(s)], got {s.speed_sd}")
+    if not (isinstance(s.pace_sd, int | float) and math.isfinite(s.pace_sd) and s.pace_sd >= 0):
+        raise SettingsError(f"predict: pace_sd must be a finite number >= 0, got {s.pace_sd}")
+    if not (isinstance(s.search_sd, int | float) and math.isfinite(s.search_sd) and s.search_sd >= 0):
+        raise SettingsError(f"predict: search_sd must be a finite number >= 0 [rad], got {s.search_sd}")
+    if not (isinstance(s.memory_s, int | float) and math.isfinite(s.memory_s) and s.memory_s >= 0):
+        raise SettingsError(f"predict: memory_s must be a finite number >= 0 [s], got {s.memory_s}")
+    if not (isinstance(s.tries, numbers.Integral) and 1 <= s.tries <= 64):
+        raise SettingsError(f"predict: tries must be an integer in 1..64, got {s.tries}")
     if not (isinstance(s.standing_window, numbers.Integral) and s.standing_window >= 1 and s.standing_distance >= 0):
         raise SettingsError("predict: standing_window must be an integer >= 1 and standing_distance >= 0 m")

@@ -112,15 +112,15 @@ def test_probabilistic_scores(walkers):
     pred = make_pred([1.0], x, np.zeros_like(x), np.ones((1, 1, n)), ids=(1,))
     m = evaluate(pred, walkers, horizons=[1], bandwidth_floor=0.1).iloc[0]
     assert m["energy"] == pytest.approx(0.3)  # the energy score of a point forecast is its error
-    h = 0.1  # a single sample gets the bandwidth floor
-    assert m["nll"] == pytest.approx(0.5 * (0.3 / h) ** 2 + math.log(2 * math.pi * h * h))
+    assert np.isnan(m["nll"])  # one sample has no spread: no density, no NLL (documented in density.kde_nll)
+    assert np.isnan(m["cover90"])
     # a wide, centred ensemble scores better than a sharp, wrong one
     rng = np.random.default_rng(0)
     spread = 1.0 + rng.normal(0, 0.3, (20, 2))  # step 1 around the truth x = 2 (shifted below)
     x = np.stack([np.full(20, 1.0), spread[:, 0] + 1.0], -1)[None]
     y = np.stack([np.zeros(20), spread[:, 1] - 1.0], -1)[None]
     wide = evaluate(make_pred([1.0], x, y, np.ones((1, 20, 2)), ids=(1,)), walkers, horizons=[1]).iloc[0]
-    assert wide["nll"] < m["nll"] and np.isfinite(wide["energy"])
+    assert np.isfinite(wide["nll"]) and np.isfinite(wide["energy"]) and wide["energy"] < m["energy"]
 
 
 def test_defaults_and_errors(walkers):

@@ -260,3 +260,97 @@ def test_no_particles_by_locations_array(field):
     shapes = list(_shapes(jax.make_jaxpr(f)(jax.random.key(0)).jaxpr))
     assert (111, rmap.index.max_candidates) in shapes
     assert not any(111 in s and sizes & set(s) for s in shapes)
+
+
+def _lasting(**kw):
+    from bayes_cliff.prediction.rollout import Lasting
+
+    par = dict(speed_pull=jnp.float32(0.0), heading_sd=jnp.float32(0.0), speed_sd=jnp.float32(0.0),
+               pace_sd=jnp.float32(0.0))
+    return Lasting(**{**par, **kw})
+
+
+def test_default_step_keeps_every_particle_on_the_map(field):
+    # the field ends at x = 10: the reference step leaves it after ~6 steps from x = 5; the default step never does
+    rmap = prepare_map(field, 1.0)
+    xy0, sp, hd = (np.array([[5.0, 0.0]] * P, np.float32), np.ones(P, np.float32), np.zeros(P, np.float32))
+    ref = rollout(jax.random.key(0), xy0, sp, hd, rmap, n_steps=T, samples=S, dt=1.0, beta=1.0)
+    assert not np.asarray(ref["alive"])[:, :, -1].any()
+    out = rollout(jax.random.key(0), xy0, sp, hd, rmap, n_steps=T, samples=S, dt=1.0, beta=1.0,
+                  lasting=_lasting(heading_sd=jnp.float32(0.3)))
+    assert np.asarray(out["alive"]).all()
+    x, y = np.asarray(out["x"]), np.asarray(out["y"])
+    d2 = neighbours_dense(field.centres, np.stack([x.ravel(), y.ravel()], -1), 1.0)
+    assert d2.any(1).all()  # every recorded position has a map location within r_s
+
+
+def test_default_step_without_noise_follows_the_field_exactly(field):
+    # no noise, tiny map spread, heading already the map's: exactly x0 + k (until the map's edge is near)
+    rmap = prepare_map(field, 1.0)
+    xy0, sp, hd = (np.array([[-9.0, 0.0]] * P, np.float32), np.ones(P, np.float32), np.zeros(P, np.float32))
+    out = rollout(jax.random.key(3), xy0, sp, hd, rmap, n_steps=T, samples=S, dt=1.0, beta=1.0,
+                  lasting=_lasting())
+    want = np.broadcast_to(-9.0 + np.arange(T), (P, S, T))
+    np.testing.assert_allclose(np.asarray(out["x"]), want, atol=1e-4)
+    np.testing.assert_allclose(np.asarray(out["y"]), 0.0, atol=1e-4)
+
+
+def _loop_par(**kw):
+    par = dict(speed_pull=0.0, heading_sd=0.0, speed_sd=0.0, pace_sd=0.0, search_sd=0.0, memory=0.0,
+               component="responsibility", tries=4, resample=True)
+    return {**par, **kw}
+
+
+def _run_lasting(cmap, xy0, key, par):
+    from bayes_cliff.prediction.rollout import Lasting
+
+    fl = {k: jnp.float32(v) for k, v in par.items() if k not in ("component", "tries", "resample")}
+    lasting = Lasting(**fl, component=par["component"], tries=par["tries"], resample=par["resample"])
+    xy0 = np.asarray(xy0, np.float32)
+    out = rollout(jax.random.key(key), xy0, np.ones(P, np.float32), np.zeros(P, np.float32), prepare_map(cmap, 1.0),
+                  n_steps=T, samples=S, dt=1.0, beta=1.0, lasting=lasting)
+    return {k: np.asarray(v) for k, v in out.items()}
+
+
+def test_default_step_loop_twin_exact_without_noise(field):
+    # noise off, tiny map spread: both versions walk +x, wait at the field's edge (x = 10) and never stop
+    from bayes_cliff.loops.rollout import rollout_loop_lasting
+
+    xy0 = [[5.0, 0.3], [-3.0, -2.0]]
+    jx = _run_lasting(field, xy0, 0, _loop_par())
+    lp = rollout_loop_lasting(np.random.default_rng(0), xy0, [1.0] * P, [0.0] * P, field, n_steps=T, samples=S,
+                              dt=1.0, beta=1.0, radius_sq=1.0, par=_loop_par())
+    for k in ("x", "y"):
+        np.testing.assert_allclose(jx[k], lp[k], atol=1e-4)
+    dh = jx["heading"] - lp["heading"]
+    np.testing.assert_allclose(np.arctan2(np.sin(dh), np.cos(dh)), 0.0, atol=1e-4)  # 0 and 2π - 1e-7 agree
+    np.testing.assert_array_equal(jx["alive"], lp["alive"])
+    assert lp["alive"].all() and np.isclose(lp["x"][0, :, -1], 10.0).all()  # 5, 6, ..., 10, then waits
+
+
+def test_default_step_loop_twin_same_statistics_with_noise(field):
+    # noise on, near the field's edge: tries, the search turn and resampling all act; compare final positions
+    from bayes_cliff.loops.rollout import rollout_loop_lasting
+
+    par = _loop_par(heading_sd=0.4, speed_sd=0.2, pace_sd=0.2, search_sd=0.8, speed_pull=0.1)
+    n = 40
+    jx = [_run_lasting(field, [[6.0, 0.0]] * P, i, par) for i in range(n)]
+    lp = rollout_loop_lasting(np.random.default_rng(1), [[6.0, 0.0]] * (n * P), [1.0] * (n * P), [0.0] * (n * P),
+                              field, n_steps=T, samples=S, dt=1.0, beta=1.0, radius_sq=1.0, par=par)
+    for c in ("x", "y"):
+        a = np.concatenate([o[c][:, :, -1].ravel() for o in jx])
+        b = lp[c][:, :, -1].ravel()
+        se = math.hypot(a.std(), b.std()) / math.sqrt(len(b))
+        assert abs(a.mean() - b.mean()) < 4 * se, c
+        assert abs(a.std() / b.std() - 1) < 0.2, c
+
+
+def test_default_step_on_a_one_location_map_waits_there_never_nan(one_location):
+    # one location (north at 1 m/s): a person at it walks 1 m north and then has no further step on the map
+    # (every try leaves r_s = 1 m), so every particle waits at the last on-map point; nothing is NaN
+    par = _loop_par(heading_sd=0.2, speed_sd=0.1)
+    out = _run_lasting(one_location, [[0.0, 0.0]] * P, 0, par)
+    assert np.asarray(out["alive"]).all()
+    for k in ("x", "y", "heading"):
+        assert np.isfinite(out[k]).all()
+    assert (np.hypot(out["x"], out["y"]) < 1.0).all()

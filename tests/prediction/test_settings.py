@@ -68,3 +68,13 @@ def test_rollout_table_has_every_setting_plus_preset_and_mode():
     fields = {f.name for f in dataclasses.fields(ps.RolloutTable)}
     assert fields == {f.name for f in dataclasses.fields(ps.PredictSettings)} | {"preset", "mode"}
     assert all(v is None for v in dataclasses.asdict(ps.RolloutTable()).values())
+
+
+@pytest.mark.parametrize("name", ["speed_pull", "heading_sd", "speed_sd", "pace_sd", "search_sd", "memory_s"])
+def test_nan_or_negative_step_parameters_are_refused(name):
+    from bayes_cliff.errors import SettingsError
+    from bayes_cliff.prediction.settings import resolve_settings
+
+    for bad in (float("nan"), -0.1):
+        with pytest.raises(SettingsError, match=name):
+            resolve_settings("atc-paper", **{name: bad})
