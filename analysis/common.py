@@ -262,13 +262,13 @@ def eval_settings(ctx: Context, **what) -> dict[str, Any]:
             **what}
 
 
-def evaluate(pred, ctx: Context):
+def evaluate(pred, ctx: Context, protocol: str = "paper"):
     """``bayes_cliff.evaluation`` of predictions on the test tracks, one row per (method, horizon_s)."""
     import bayes_cliff as bc
 
     s = ctx.settings
     horizons = [k * s.dt for k in range(1, int(round(s.horizon / s.dt)) + 1)]
-    table = bc.evaluate(pred, ctx.data.test, horizons=horizons)
+    table = bc.evaluate(pred, ctx.data.test, horizons=horizons, protocol=protocol)
     return pd.DataFrame(table).reset_index(drop=True)
 
 
@@ -320,6 +320,90 @@ def cvm_metrics(ctx: Context, repetition: int) -> pd.DataFrame:
         return evaluate(pred, ctx)
 
     return ctx.cache.get(f"metrics-cvm-r{repetition}", settings, compute, kind="frame").assign(repetition=repetition)
+
+
+#: the methods compared on the same people (the two CLiFF-LHMP modes, the LSTM, CVM) and the protocols they are
+#: scored under (bayes_cliff.evaluation: ``paper`` scores a stopped rollout up to its last point, ``complete`` every
+#: sample at every step the track reaches, a stopped one held where it stopped)
+COMPARED = ("reference", "default", "lstm", "cvm")
+PROTOCOLS = ("paper", "complete")
+COMPARED_LABELS = {"reference": "CLiFF-LHMP (reference)", "default": "CLiFF-LHMP (default)", "lstm": "LSTM",
+                   "cvm": "CVM"}
+COMPARED_COLORS = {"reference": "#7fb2e0", "default": COLORS["cliff"], "lstm": COLORS["lstm"], "cvm": COLORS["cvm"]}
+
+
+def compared_metrics(ctx: Context, n: int, repetition: int) -> pd.DataFrame:
+    """:data:`COMPARED` of the draw (n, r) on the same people (``bayes_cliff.evaluation.common_people``: every
+    method has a non-empty prediction for them) under both :data:`PROTOCOLS`, all horizons; cached. Columns of
+    ``evaluate`` with ``method`` one of :data:`COMPARED`, plus ``protocol``, ``n_common`` (people kept),
+    ``n_train``, ``repetition``."""
+    import bayes_cliff as bc
+    from bayes_cliff.evaluation import common_people, restrict
+
+    s = ctx.settings
+    settings = eval_settings(ctx, what="metrics-compared", map=map_settings(ctx, n, repetition),
+                             lstm=lstm_settings_dict(ctx, n, repetition), methods=list(COMPARED),
+                             protocols=list(PROTOCOLS))
+
+    def compute():
+        cmap = fit_map(ctx, n, repetition)
+        preds = {m: predict_cliff(ctx, cmap, repetition, n, mode=m) for m in ("reference", "default")}
+        preds["lstm"] = bc.predict(train_lstm(ctx, n, repetition), ctx.data.test, method="lstm",
+                                   **predict_kwargs(ctx))
+        preds["cvm"] = bc.predict(None, ctx.data.test, method="cvm", key=key(s.seed, "predict-cvm", repetition),
+                                  **predict_kwargs(ctx))
+        ids = common_people(*preds.values())
+        return pd.concat([evaluate(restrict(p, ids), ctx, protocol=pr).assign(method=m, protocol=pr,
+                                                                               n_common=len(ids))
+                          for pr in PROTOCOLS for m, p in preds.items()], ignore_index=True)
+
+    table = ctx.cache.get(f"metrics-compared-N{n}-r{repetition}", settings, compute, kind="frame")
+    return table.assign(n_train=n, repetition=repetition)
+
+
+def protocol_claims(summary: pd.DataFrame, horizon: float, what: str) -> list[dict]:
+    """Claim rows "the reference CLiFF-LHMP beats the LSTM / CVM at ``horizon``", one per protocol, from a
+    :func:`mean_std` summary over (``protocol``, ``method``, ...) at that horizon; ``what``: where (e.g. "for
+    every N")."""
+    out = []
+    for rival in ("lstm", "cvm"):
+        for pr in PROTOCOLS:
+            g = summary[summary["protocol"] == pr]
+            ref = g[g["method"] == "reference"]["ade_mean"].to_numpy()
+            other = g[g["method"] == rival]["ade_mean"].to_numpy()
+            if not len(ref) or len(ref) != len(other):
+                continue
+            people = g[g["method"] == "reference"]["n_people"].mean()
+            out.append({"claim": f"CLiFF-LHMP (reference) has a lower ADE than {COMPARED_LABELS[rival]} at "
+                                 f"{horizon:g} s {what} ({pr} protocol, same people)",
+                        "paper": "yes (paper protocol)",
+                        "this_run": f"{int((ref < other).sum())}/{len(ref)}; ADE {ref.mean():.2f} vs "
+                                    f"{other.mean():.2f} m over ~{people:.0f} people",
+                        "holds": bool((ref < other).all())})
+    return out
+
+
+def only_under_paper(claims: list[dict]) -> str:
+    """The report's sentence naming the claims (of :func:`protocol_claims`) that hold under the paper's protocol
+    but not the complete one (a template filled from the numbers)."""
+    def base(c, pr):
+        tail = f" ({pr} protocol, same people)"
+        return c["claim"][: -len(tail)] if c["claim"].endswith(tail) else None
+
+    held = {base(c, "paper"): c["holds"] for c in claims if base(c, "paper")}
+    comp = {base(c, "complete"): c["holds"] for c in claims if base(c, "complete")}
+    only = [k for k, v in held.items() if v and not comp.get(k, True)]
+    both = [k for k, v in held.items() if v and comp.get(k, False)]
+    neither = [k for k, v in held.items() if not v]
+    parts = []
+    if only:
+        parts.append("Holds only under the paper's protocol (a stopped rollout scored up to its last point): "
+                     + "; ".join(only) + ".")
+    if both:
+        parts.append("Holds under both protocols: " + "; ".join(both) + ".")
+    if neither:
+        parts.append("Does not hold even under the paper's protocol: " + "; ".join(neither) + ".")
+    return " ".join(parts)
 
 
 # ---------------------------------------------------------------------------------------------------------------

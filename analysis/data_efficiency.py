@@ -125,6 +125,37 @@ def claims(summary: pd.DataFrame, horizon: float) -> list[dict]:
     return out
 
 
+def compared(ctx: Context, horizon: float) -> pd.DataFrame:
+    """Both CLiFF-LHMP modes, the LSTM and CVM on the same people under both protocols (``common.compared_metrics``)
+    at ``horizon``: mean ± std over draws per (protocol, method, N)."""
+    s = ctx.settings
+    jobs = [(n, r) for r in range(s.repetitions) for n in s.sizes]
+    long = pd.concat([common.compared_metrics(ctx, n, r) for n, r in
+                      common.progress(jobs, ctx, desc="same people, both protocols (N, draw)")], ignore_index=True)
+    cols = ["ade_mean", "fde_mean", "n_people", "alive_share", "n_common"]
+    return common.mean_std(common.at_horizon(long, horizon), ["protocol", "method", "n_train"], cols)
+
+
+def protocol_figure(summary: pd.DataFrame, ctx: Context, horizon: float) -> str:
+    """ADE at ``horizon`` against N: one panel per protocol, the four methods on the same people."""
+    plt = common.style()
+    fig, axes = plt.subplots(1, len(common.PROTOCOLS), figsize=(10, 3.8), sharey=True)
+    for ax, pr in zip(axes, common.PROTOCOLS, strict=True):
+        for m in common.COMPARED:
+            g = summary[(summary["protocol"] == pr) & (summary["method"] == m)].sort_values("n_train")
+            x, y, sd = g["n_train"].to_numpy(), g["ade_mean"].to_numpy(), g["ade_mean_std"].to_numpy()
+            ax.plot(x, y, "--" if m == "cvm" else "o-", color=common.COMPARED_COLORS[m], lw=2, ms=4,
+                    label=common.COMPARED_LABELS[m])
+            ax.fill_between(x, y - sd, y + sd, color=common.COMPARED_COLORS[m], alpha=0.18, lw=0)
+        ax.set_xlabel("training tracks N")
+        ax.set_title(f"ADE at {horizon:g} s, {pr} protocol")
+        ax.set_ylim(bottom=0)
+    axes[0].set_ylabel("ADE [m]")
+    axes[0].legend(loc="lower left", fontsize=8)
+    fig.tight_layout()
+    return common.save_figure(fig, ctx, "data_efficiency_protocols")
+
+
 def run(ctx: Context) -> StageResult:
     s = ctx.settings
     long = sweep(ctx)
@@ -132,6 +163,10 @@ def run(ctx: Context) -> StageResult:
     fig = figure(summary, ctx, s.horizon)
     table = pretty(summary)
     cl = claims(summary, s.horizon)
+    both = compared(ctx, s.horizon)
+    both_claims = common.protocol_claims(both, s.horizon, "for every N")
+    cl += both_claims
+    fig_both = protocol_figure(both, ctx, s.horizon)
     people = summary["n_people"].median() if "n_people" in summary else np.nan
     alive = summary[summary["method"] == "cliff"].set_index("n_train")["alive_share"]
 
@@ -153,16 +188,23 @@ def run(ctx: Context) -> StageResult:
         f"LSTM: hidden {lstm_s.hidden_size}, Adam lr {lstm_s.learning_rate:g} ({lstm_s.lr_schedule} schedule), batch "
         f"{lstm_s.batch_size}, trained until the smoothed loss on {100 * lstm_s.val_fraction:g}% held-out training "
         f"tracks stops improving (patience {lstm_s.patience} x {lstm_s.eval_every} steps; {lstm_s.max_steps} steps is "
-        "only a safety budget), the same rule for every N; how each training ended: the LSTM training section."
+        "only a safety budget), the same rule for every N; how each training ended: the LSTM training section. "
+        f"Same people, both protocols (table data_efficiency_protocols, second figure): the reference and default "
+        f"CLiFF-LHMP modes, the LSTM and CVM restricted to the ~{both['n_common'].mean():.0f} people all four "
+        f"predict, scored under the paper's protocol and the complete one (every sample counts at every step the "
+        f"track reaches; a stopped rollout is held where it stopped). " + common.only_under_paper(both_claims)
     )
     return StageResult(
         name="data_efficiency", title=TITLE, text=text,
-        tables={"data_efficiency": table, "data_efficiency_summary": summary, "data_efficiency_runs": long},
+        tables={"data_efficiency": table, "data_efficiency_summary": summary, "data_efficiency_runs": long,
+                "data_efficiency_protocols": both},
         figures=[(fig, f"ADE/FDE at {s.horizon:g} s of CLiFF-LHMP and the LSTM against the number of training "
-                       "tracks; shading: one std over draws; dashed: CVM")],
+                       "tracks; shading: one std over draws; dashed: CVM"),
+                 (fig_both, f"ADE at {s.horizon:g} s against N, the same people for every method: paper protocol "
+                            "(left) and complete protocol (right)")],
         claims=cl,
         numbers={"summary": summary.to_dict(orient="records")},
-        inline=("data_efficiency",),
+        inline=("data_efficiency", "data_efficiency_protocols"),
     )
 
 

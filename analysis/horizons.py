@@ -81,12 +81,50 @@ def sensitivity(summary: pd.DataFrame) -> pd.DataFrame:
     return (100 * (g.max() - g.min()) / g.min()).rename("ade_spread_over_N_pct").reset_index()
 
 
+def compared(ctx: Context) -> pd.DataFrame:
+    """Both CLiFF-LHMP modes, the LSTM and CVM on the same people under both protocols, N = the largest of
+    ``horizon_sizes``, at the report's horizons: mean ± std over draws per (protocol, method, horizon)."""
+    s = ctx.settings
+    n = max(s.horizon_sizes)
+    long = pd.concat([common.compared_metrics(ctx, n, r) for r in range(s.repetitions)], ignore_index=True)
+    keep = np.zeros(len(long), bool)
+    for h in s.horizons:
+        keep |= np.abs(long["horizon_s"].astype(float).to_numpy() - h) < 1e-6
+    cols = ["ade_mean", "fde_mean", "n_people", "alive_share", "n_common"]
+    return common.mean_std(long[keep], ["protocol", "method", "horizon_s"], cols).assign(n_train=n)
+
+
+def protocol_figure(summary: pd.DataFrame, ctx: Context) -> str:
+    """ADE and FDE against the horizon, one row of panels per protocol, the four methods on the same people."""
+    plt = common.style()
+    fig, axes = plt.subplots(2, len(common.PROTOCOLS), figsize=(10, 7), sharex=True, sharey="col")
+    for j, pr in enumerate(common.PROTOCOLS):
+        for i, (metric, label) in enumerate((("ade_mean", "ADE"), ("fde_mean", "FDE"))):
+            ax = axes[i, j]
+            for m in common.COMPARED:
+                g = summary[(summary["protocol"] == pr) & (summary["method"] == m)].sort_values("horizon_s")
+                ax.plot(g["horizon_s"], g[metric], "--" if m == "cvm" else "o-", color=common.COMPARED_COLORS[m],
+                        lw=2, ms=4, label=common.COMPARED_LABELS[m])
+            ax.set_title(f"{label}, {pr} protocol")
+            ax.set_ylabel(f"{label} [m]")
+            ax.set_ylim(bottom=0)
+            if i == 1:
+                ax.set_xlabel("prediction horizon [s]")
+    axes[0, 0].legend(loc="upper left", fontsize=8)
+    fig.tight_layout()
+    return common.save_figure(fig, ctx, "horizons_protocols")
+
+
 def run(ctx: Context) -> StageResult:
     s = ctx.settings
     long = collect(ctx)
     summary = summarise(long)
     fig = figure(summary, ctx)
     spread = sensitivity(summary)
+    both = compared(ctx)
+    last = max(s.horizons)
+    both_claims = common.protocol_claims(common.at_horizon(both, last), last, f"with N = {max(s.horizon_sizes)}")
+    fig_both = protocol_figure(both, ctx)
     claims = []
     if len(spread) >= 2 and len(s.horizon_sizes) >= 2:
         first, last = spread.iloc[0], spread.iloc[-1]
@@ -100,16 +138,24 @@ def run(ctx: Context) -> StageResult:
     text = (f"CLiFF-LHMP with maps from N = {', '.join(map(str, s.horizon_sizes))} training tracks, "
             f"{s.repetitions} draws each (the same maps and rollouts as the data-efficiency sweep); horizons "
             f"{', '.join(f'{h:g}' for h in s.horizons)} s. At each horizon only the people whose track reaches it "
-            "count, so the set of people shrinks with the horizon (column n_people of the summary).")
+            "count, so the set of people shrinks with the horizon (column n_people of the summary). "
+            f"Same people, both protocols (table horizons_protocols, second figure; N = {max(s.horizon_sizes)}): the "
+            "reference and default CLiFF-LHMP modes, the LSTM and CVM on the people all four predict; under the "
+            "paper's protocol a stopped reference rollout drops out, under the complete one it is held where it "
+            "stopped. " + common.only_under_paper(both_claims))
+    claims += both_claims
     return StageResult(
         name="horizons", title=TITLE, text=text,
-        tables={"horizons": pretty(summary), "horizons_summary": summary, "horizons_sensitivity": spread},
+        tables={"horizons": pretty(summary), "horizons_summary": summary, "horizons_sensitivity": spread,
+                "horizons_protocols": both},
         figures=[(fig, "ADE/FDE of CLiFF-LHMP against the prediction horizon for N = "
                        f"{', '.join(map(str, s.horizon_sizes))} training tracks; shading: one std over draws; "
-                       "dashed: CVM")],
+                       "dashed: CVM"),
+                 (fig_both, "ADE/FDE against the horizon on the same people: paper protocol (left), complete "
+                            "protocol (right); reference and default CLiFF-LHMP, LSTM, CVM (dashed)")],
         claims=claims,
         numbers={"sensitivity": spread.to_dict(orient="records")},
-        inline=("horizons", "horizons_sensitivity"),
+        inline=("horizons", "horizons_sensitivity", "horizons_protocols"),
     )
 
 

@@ -55,6 +55,21 @@ def pick_tracks(test, observe: int, horizon: float, k: int) -> list[int]:
     return picked
 
 
+def _reference_stops(pred, pid) -> np.ndarray:
+    """(k, 2) [m] last live positions of the samples of ``pid`` that stop before the prediction's last step."""
+    c = pred.ds.sel(person=pid)
+    alive = c["alive"].values
+    steps = pred.ds.attrs.get("n_steps")  # per person: the steps the protocol predicts
+    where = np.flatnonzero(pred.ds["person"].values == pid)
+    n_steps = int(steps[where[0]]) if steps is not None and len(where) else alive.shape[1]
+    out = []
+    for j in range(alive.shape[0]):
+        live = np.flatnonzero(alive[j])
+        if len(live) and live[-1] < n_steps - 1:
+            out.append((c["x"].values[j, live[-1]], c["y"].values[j, live[-1]]))
+    return np.asarray(out, float).reshape(-1, 2)
+
+
 def run(ctx: Context) -> StageResult:
     import bayes_cliff as bc
 
@@ -68,6 +83,8 @@ def run(ctx: Context) -> StageResult:
     cmap = common.fit_map(ctx, n, 0)
     model = common.train_lstm(ctx, n, 0)
     cliff = bc.predict(cmap, sub, method="cliff", key=common.key(s.seed, "qualitative"), **common.predict_kwargs(ctx))
+    ref = bc.predict(cmap, sub, method="cliff", key=common.key(s.seed, "qualitative"),
+                     **{**common.predict_kwargs(ctx), "mode": "reference"})
     lstm = bc.predict(model, sub, method="lstm", **common.predict_kwargs(ctx))
     plt = common.style()
     bg = ctx.data.background
@@ -89,6 +106,10 @@ def run(ctx: Context) -> StageResult:
             a = c["alive"].values[j]
             ax.plot(c["x"].values[j][a], c["y"].values[j][a], color=common.COLORS["cliff"], lw=0.8, alpha=0.35,
                     zorder=2, label="CLiFF-LHMP samples" if j == 0 else None)
+        stops = _reference_stops(ref, pid)
+        if len(stops):
+            ax.plot(stops[:, 0], stops[:, 1], "x", color="#0b2f57", ms=6, mew=1.6, zorder=5,
+                    label="reference rollout stops")
         ll = lstm.ds.sel(person=pid)
         ax.plot(ll["x"].values[0], ll["y"].values[0], color=common.COLORS["lstm"], lw=2.2, zorder=3, label="LSTM")
         ax.plot(xy[fut, 0], xy[fut, 1], color=common.COLORS["truth"], lw=2.2, zorder=4, label="ground truth")
@@ -107,8 +128,11 @@ def run(ctx: Context) -> StageResult:
         ax.set_title(f"person {pid}")
         ax.set_xlabel("x [m]")
         ax.set_ylabel("y [m]")
+        r = ref.ds.sel(person=pid)
         summary.append({"person": pid, "track_s": float(t[-1] - t[0]), "alive_samples_at_end":
-                        int(c["alive"].values[:, -1].sum()), "samples": int(c.sizes["sample"])})
+                        int(c["alive"].values[:, -1].sum()), "reference_alive_at_end":
+                        int(r["alive"].values[:, -1].sum()), "reference_stopped": len(stops),
+                        "samples": int(c.sizes["sample"])})
     for ax in axes.ravel()[n_pan:]:
         ax.set_visible(False)
     axes.ravel()[0].legend(loc="best", fontsize=8, frameon=True, framealpha=0.85)
@@ -117,11 +141,14 @@ def run(ctx: Context) -> StageResult:
     path = common.save_figure(fig, ctx, "qualitative")
     text = (f"{len(ids)} test tracks chosen by a fixed rule (they turn by 45-135° within {s.horizon:g} s after the "
             f"observation; longest walks first; starts >= 15 m apart); {s.samples} CLiFF-LHMP samples each "
-            "(a sample ends where the map has no location within r_s), the LSTM's single prediction.")
+            f"(the {s.mode} mode), the LSTM's single prediction, and x where a rollout of the reference mode "
+            "(same map, same key) stops before the horizon because the map has no location within r_s: "
+            f"{int(sum(r['reference_stopped'] for r in summary))} of {s.samples * len(ids)} reference rollouts "
+            "stop in these panels (table qualitative_tracks).")
     return StageResult(name="qualitative", title=TITLE, text=text,
                        tables={"qualitative_tracks": pd.DataFrame(summary)},
                        figures=[(path, "Observed (green), ground truth (red), CLiFF-LHMP samples (blue), "
-                                       "LSTM (orange)")])
+                                       "LSTM (orange), x: where a reference-mode rollout stops")])
 
 
 def main(argv: list[str] | None = None) -> int:

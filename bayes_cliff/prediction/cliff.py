@@ -5,7 +5,8 @@ rule), runs :func:`bayes_cliff.prediction.rollout.rollout` over batches of at mo
 jitted call per batch, S samples per person; the last batch padded to the same shape, so one compilation) and
 returns :class:`~bayes_cliff.prediction.predictions.Predictions`. CVM is the same program without a map (one
 deterministic sample). A person whose start point has no map location within the radius gets an empty
-prediction (alive all False), counted in a DataWarning.
+prediction (alive all False), counted in a DataWarning. People observed at zero speed are counted in the attribute
+``n_zero_speed`` (their predictions are finite: see :func:`predict_cliff`).
 """
 
 from __future__ import annotations
@@ -80,6 +81,9 @@ def predict_cliff(cmap, st: Starts, s: PredictSettings, rules: Rules, attrs: dic
                           f"location within r_s = {attrs['radius']:g} m: their predictions are empty (alive = "
                           "False at every step)", DataWarning, stacklevel=3)
         attrs["n_outside_map"] = int(outside.sum())
+    # observed at zero speed over the window (a standing start): well defined, never NaN — the reference keeps the
+    # speed 0 (the prediction stands), the default mode's speed pull and noise may set the particles walking
+    attrs["n_zero_speed"] = int((np.asarray(st.speed) <= 0).sum())
     attrs["n_steps"] = st.n_steps.astype(int).tolist()
     return Predictions.from_arrays(st.person_ids, st.t, out["x"], out["y"], alive, method=method, attrs=attrs)
 

@@ -191,8 +191,8 @@ class Lasting:
         component: ``"weight"`` (the reference: Categorical by weight) or ``"responsibility"`` (the posterior
             responsibility of each component given the particle's current velocity: weight × density) (static).
         search_sd: () [rad] extra turn of the later tries: try r (0-based) of R adds a turn of standard deviation
-            search_sd · r / (R − 1) (site ``"search"``), so that a particle facing the map's edge looks around it
-            before it gives up (try 0 is the plain draw).
+            search_sd · r / (R − 1) (drawn with the turn noise as one Gaussian, site ``"turn"``), so that a
+            particle facing the map's edge looks around it before it gives up (try 0 is the plain draw).
         memory: () AR(1) coefficient per step of the particle's standardised deviation from its component (z in
             :func:`lasting_step`; start z ~ N(0, I), site ``"z0"``), in [0, 1): exp(−Δt / τ) for a memory time τ.
         tries: velocities drawn per particle and step (plate ``"try"``); the first whose next position still has a
@@ -266,7 +266,7 @@ def lasting_step(rmap: RolloutMap, par: Lasting, carry, draw, *, dt, beta, sampl
     """One step of the default mode (the scan body of :func:`cliff_program`).
 
     Location as the mode selects; ``par.tries`` candidate (component, velocity) draws per particle (sites
-    ``"component"``, ``"velocity"``, ``"turn"``, ``"accel"``, ``"search"`` in plates ``"try"`` × ``"particle"``).
+    ``"component"``, ``"velocity"``, ``"turn"``, ``"accel"`` in plates ``"try"`` × ``"particle"``).
     A candidate velocity is the component's mean plus its Cholesky factor times the particle's standardised
     deviation z, an AR(1) with coefficient ``par.memory`` (z' = a z + √(1 − a²) ε, ε the ``"velocity"`` site): a
     particle keeps walking on its side of the flow for a while, so the cloud spreads with the map's own spread
@@ -275,6 +275,13 @@ def lasting_step(rmap: RolloutMap, par: Lasting, carry, draw, *, dt, beta, sampl
     location within r_s is taken. A particle with none takes a surviving sibling's state (``par.resample``), else
     waits one step where it is (its position is on the map), turned and with the speed of its first candidate,
     and draws again at the next step: a default-mode rollout stops only if it starts off the map.
+
+    Speed (issue 14): the carry holds the location of the current position, taken from the chosen try's
+    neighbour query (no second query per step); the Categorical sites are sampled by the inverse CDF
+    (:class:`InverseCdfCategorical`: one uniform per draw, not K Gumbels, and one instead of ``samples`` for the
+    ancestor) and the turn and search noise are one Gaussian: half the random numbers of the first version, the
+    same distribution (a different stream for a given key; tests/prediction/test_rollout.py checks it against
+    the loop twin and the sampler against the Categorical).
     """
     pos, last, heading, speed, alive, z, loc, found = carry
     n = pos.shape[0]

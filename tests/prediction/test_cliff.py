@@ -55,3 +55,26 @@ def test_attributes_and_people_outside_the_map(scene):
     assert attrs["radius"] == cmap.resolution and radius_sq == cmap.resolution  # reference: r_s compared with d²
     _, radius_sq = cliff_attrs(cmap, PredictSettings(radius=0.5), MODES["default"])
     assert math.isclose(radius_sq, 0.25)
+
+
+@pytest.mark.parametrize("mode", ["default", "reference"])
+def test_zero_speed_over_the_observation_window_is_counted_and_never_nan(scene, mode):
+    # person 1 stands still for the 3 observed points (speed 0, same position), then walks: not standing by the
+    # filter (7 m from the point 10 samples later), so it is predicted from a start speed of exactly 0
+    cmap, _ = scene
+    t = np.arange(20.0)
+    x = np.r_[np.full(3, 1.0), 1.0 + np.arange(1.0, 18.0)]
+    still = pd.DataFrame({"person_id": 1, "t": t, "x": x, "y": 0.0, "speed": np.r_[np.zeros(3), np.ones(17)],
+                          "heading": 0.0})
+    walks = pd.DataFrame({"person_id": 2, "t": t, "x": 1.0 + t, "y": 1.0, "speed": 1.0, "heading": 0.0})
+    tr = Trajectories(pd.concat([still, walks]), "zero-speed")
+    pred = predict(cmap, tr, mode=mode, key=jax.random.key(0), **KW)
+    assert pred.ds.attrs["n_zero_speed"] == 1 and pred.ds.attrs["n_outside_map"] == 0
+    x0 = pred.ds["x"].sel(person=1).values
+    assert np.isfinite(x0).all() and np.isfinite(pred.ds["y"].values).all()
+    assert pred.ds["alive"].sel(person=1).values.all()
+    moved = x0[:, -1] - x0[:, 0]
+    if mode == "reference":
+        np.testing.assert_array_equal(moved, 0.0)  # the observed speed 0 is kept: the prediction stands
+    else:
+        assert (moved >= 0).all() and moved.mean() > 0  # pulled toward the map's 1.2 m/s along +x

@@ -354,3 +354,21 @@ def test_default_step_on_a_one_location_map_waits_there_never_nan(one_location):
     for k in ("x", "y", "heading"):
         assert np.isfinite(out[k]).all()
     assert (np.hypot(out["x"], out["y"]) < 1.0).all()
+
+
+def test_inverse_cdf_categorical_has_the_categorical_distribution_and_skips_zero_weights():
+    # the default step's sampler (one uniform per draw instead of Gumbel-max's K): frequencies within 4 standard
+    # errors of the probabilities, a weight-0 category (logit -inf, as padded components are) never drawn
+    from bayes_cliff.prediction.rollout import InverseCdfCategorical
+
+    p = np.array([0.2, 0.0, 0.5, 0.3])
+    logits = jnp.log(jnp.asarray(p, jnp.float32))
+    d = InverseCdfCategorical(logits=jnp.stack([logits, logits[::-1]]), validate_args=False)  # batch of 2
+    n = 100_000
+    x = np.asarray(jax.jit(lambda k: d.sample(k, (n,)))(jax.random.key(0)))
+    assert x.shape == (n, 2) and x.dtype == np.int32
+    for col, probs in ((0, p), (1, p[::-1])):
+        freq = np.bincount(x[:, col], minlength=4) / n
+        assert freq[probs == 0].sum() == 0
+        np.testing.assert_array_less(np.abs(freq - probs), 4 * np.sqrt(probs * (1 - probs) / n) + 1e-12)
+    np.testing.assert_allclose(np.asarray(d.log_prob(jnp.array([2, 1]))), np.log([0.5, 0.5]), rtol=1e-6)
