@@ -30,20 +30,20 @@ def cov2(sd_t, sd_r, corr):
     return np.array([[sd_t**2, corr * sd_t * sd_r], [corr * sd_t * sd_r, sd_r**2]])
 
 
-def swn_logpdf64(value, loc, cov, windings=1):
-    """float64 log-density of the semi-wrapped normal (same formula and windings as the float32 one)."""
+def swn_logpdf64(value, loc, cov, windings=10):
+    """float64 log-density of the semi-wrapped normal: the direct sum of the bivariate normal over the 2W + 1 copies
+    θ + 2πk nearest the conditional mean of θ given ρ (W = 10: 21 windings, exact in float64 for σθ|ρ < 20 rad)."""
     value, loc, cov = (np.asarray(a, np.float64) for a in (value, loc, cov))
-    d_t = np.mod(value[..., 0] - loc[..., 0] + np.pi, TWO_PI) - np.pi
+    d_t = value[..., 0] - loc[..., 0]
     d_r = value[..., 1] - loc[..., 1]
-    a = np.sqrt(cov[..., 0, 0])
-    b = 0.5 * (cov[..., 0, 1] + cov[..., 1, 0]) / a
-    c = np.sqrt(cov[..., 1, 1] - b * b)
+    tt, tr, rr = cov[..., 0, 0], 0.5 * (cov[..., 0, 1] + cov[..., 1, 0]), cov[..., 1, 1]
+    det = tt * rr - tr * tr
+    k0 = np.round((tr / rr * d_r - d_t) / TWO_PI)  # the copy nearest the conditional mean
     terms = []
     for j in range(-windings, windings + 1):
-        z1 = (d_t + TWO_PI * j) / a
-        z2 = (d_r - b * z1) / c
-        terms.append(-0.5 * (z1 * z1 + z2 * z2))
-    return logsumexp(np.stack(terms), axis=0) - np.log(a) - np.log(c) - np.log(TWO_PI)
+        t = d_t + TWO_PI * (k0 + j)
+        terms.append(-0.5 * (rr * t * t - 2 * tr * t * d_r + tt * d_r * d_r) / det)
+    return logsumexp(np.stack(terms), axis=0) - 0.5 * np.log(det) - np.log(TWO_PI)
 
 
 def swgmm_logpdf64(value, weights, means, covs, mask):

@@ -43,9 +43,10 @@ def _np_e_step(x, w, mu, cov, alive, windings: int):
     k = len(w)
     ka = np.flatnonzero(alive)
     shifts = np.arange(-windings, windings + 1)
-    d_t = wrap_pi(x[None, :, 0] - mu[ka, 0:1])  # (Ka, n)
-    d_r = x[None, :, 1] - mu[ka, 1:2]
     c = cov[ka]
+    d_r = x[None, :, 1] - mu[ka, 1:2]
+    s = (c[:, 0, 1] / c[:, 1, 1])[:, None] * d_r  # windings counted from the conditional mean of θ given ρ
+    d_t = s + wrap_pi(x[None, :, 0] - mu[ka, 0:1] - s)  # (Ka, n)
     a = np.sqrt(c[:, 0, 0])[:, None]
     b = (c[:, 1, 0] / a[:, 0])[:, None]
     cc = np.sqrt(c[:, 1, 1] - b[:, 0] ** 2)[:, None]
@@ -119,7 +120,7 @@ def fit_em_loop(
     *,
     max_iter: int = 200,
     tol: float = 1e-5,
-    windings: int = 1,
+    windings: int = 2,
     init_size: int = 256,
     lloyd_iters: int = 10,
     return_info: bool = False,

@@ -123,7 +123,7 @@ class EMInfo(NamedTuple):
 
 # ------------------------------------------------------------------------------------------------ E-step
 def _cell_table(params: EMParams):
-    """Per (cell, component) constants of the E-step, stacked on a last axis of 8 (one gather per row)."""
+    """Per (cell, component) constants of the E-step, stacked on a last axis of 9 (one gather per row)."""
     alive = params.alive
     tt, tr, rr = params.covs[..., 0, 0], params.covs[..., 0, 1], params.covs[..., 1, 1]
     tt, tr, rr = jnp.where(alive, tt, 1.0), jnp.where(alive, tr, 0.0), jnp.where(alive, rr, 1.0)
@@ -135,16 +135,20 @@ def _cell_table(params: EMParams):
     ia, ic, bc = 1.0 / a, 1.0 / c, b / c
     v = TWO_PI * ia
     h = 0.5 * v * v * (1.0 + bc * bc)
-    return jnp.stack([base, params.means[..., 0], params.means[..., 1], ia, ic, bc, v, h], -1)
+    beta = tr / rr  # Σθρ / Σρρ: the windings are counted from the conditional mean of θ given ρ
+    return jnp.stack([base, params.means[..., 0], params.means[..., 1], ia, ic, bc, v, h, beta], -1)
 
 
-def sufficient_stats(values, mask, row_cell, params: EMParams, n_cells: int, windings: int = 1) -> SuffStats:
+def sufficient_stats(values, mask, row_cell, params: EMParams, n_cells: int, windings: int = 2) -> SuffStats:
     """E-step: responsibilities over (component, winding) and their per-cell sufficient statistics.
 
     :param values: (R, L, 2) observations (θ [rad], ρ [m/s]) in rows; ``mask`` (R, L) bool.
     :param row_cell: (R,) int, the cell of each row (several rows may share a cell).
     :param params: the current :class:`EMParams` of the ``n_cells`` cells.
     :param windings: W; the 2W + 1 windings enter as lp_j = lp_0 − j·g − j²·h (exact quadratic expansion).
+        They are counted from the conditional mean of θ given ρ (θ̃ = μθ + s + wrap(θ − μθ − s) + 2πj,
+        s = Σθρ/Σρρ·(ρ − μρ), :func:`~bayes_cliff.maps.distributions.conditional_shift`), so only σθ|ρ decides
+        how many are needed: W = 2 loses < 2·exp(−12π²/σ²θ|ρ) of the density (3e-13 at σ = 2 rad, 4e-6 at 3 rad).
 
     Components are unrolled (arrays (R, L), observation axis last), so the max / sum over components and
     windings are elementwise; the per-row moments are one batched contraction over the observation axis.
@@ -155,9 +159,10 @@ def sufficient_stats(values, mask, row_cell, params: EMParams, n_cells: int, win
     shifts = [j for j in range(-windings, windings + 1) if j]
     lps, devs = [], []
     for c in range(k):
-        base, mu_t, mu_r, ia, ic, bc, v, h = (tab[:, c, i : i + 1] for i in range(8))
-        d_t = wrap_pi(theta - mu_t)
+        base, mu_t, mu_r, ia, ic, bc, v, h, beta = (tab[:, c, i : i + 1] for i in range(9))
         d_r = rho - mu_r
+        s = beta * d_r
+        d_t = s + wrap_pi(theta - mu_t - s)
         z1 = d_t * ia
         z2 = d_r * ic - z1 * bc
         lp0 = base - 0.5 * (z1 * z1 + z2 * z2)
@@ -265,7 +270,7 @@ def log_prior(params: EMParams, prior: PriorArrays) -> jax.Array:
     return dirichlet + jnp.where(alive, mu + iw, 0.0).sum(-1)
 
 
-def log_posterior(values, mask, row_cell, params: EMParams, prior: PriorArrays, n_cells: int, windings: int = 1):
+def log_posterior(values, mask, row_cell, params: EMParams, prior: PriorArrays, n_cells: int, windings: int = 2):
     """Unnormalised log posterior (C,) of each cell: log likelihood + :func:`log_prior`."""
     stats = sufficient_stats(values, mask, row_cell, params, n_cells, windings)
     return stats.loglik + log_prior(params, prior)
@@ -396,15 +401,22 @@ def _pad_to(a, n: int, fill=0):
 
 
 def _run_buckets(cells: RaggedCells, priors: Priors, key, *, max_iter, tol, windings, row_length, bucket_slots,
-                 init_size, lloyd_iters, round_steps, progress, min_bucket_rows: int = 128):
-    """Shuffle, initialise, pack, bucket and run EM in rounds; returns (EMParams numpy (C, K, ...), EMInfo)."""
+                 init_size, lloyd_iters, round_steps, progress, min_bucket_rows: int = 128, start=None):
+    """Shuffle, initialise, pack, bucket and run EM in rounds; returns (EMParams numpy (C, K, ...), EMInfo).
+
+    ``start``: ``(SuffStats, EMParams)`` (numpy, (C, K, ...)) to continue from instead of k-means++ (step 0 is then
+    the M-step from these statistics; :func:`bayes_cliff.maps.select.fit_selected` refits a pruned mixture so).
+    """
     from tqdm.auto import tqdm
 
     priors.check()
     if windings < 0 or max_iter < 0 or round_steps < 1 or row_length < 1:
         raise SettingsError("windings and max_iter must be >= 0, round_steps and row_length >= 1")
     rng = numpy_rng(key)
-    st, par = kmeans_init(*init_subsample(cells, init_size, rng), rng, priors, lloyd_iters)
+    if start is None:
+        st, par = kmeans_init(*init_subsample(cells, init_size, rng), rng, priors, lloyd_iters)
+    else:
+        st, par = start
     packed = pack_rows(cells, row_length)
     rows_per_bucket = max(1, bucket_slots // row_length)
     if len(packed.row_cell) <= rows_per_bucket:  # small data: a smaller bucket, from few shapes (128, 256, ...)
@@ -412,7 +424,7 @@ def _run_buckets(cells: RaggedCells, priors: Priors, key, *, max_iter, tol, wind
     prior = PriorArrays.of(priors)
     c = cells.n_cells
     w, mu, cov, alive = (np.array(a) for a in par)
-    st_n, st_s1, st_s2 = st.n.copy(), st.s1.copy(), st.s2.copy()
+    st_n, st_s1, st_s2 = (np.array(a, np.float32) for a in (st.n, st.s1, st.s2))
     lp = np.full(c, -np.inf, np.float32)
     conv = np.zeros(c, bool)
     n_iter = np.zeros(c, np.int64)
@@ -517,7 +529,7 @@ def fit_em(
     *,
     max_iter: int = 200,
     tol: float = 1e-5,
-    windings: int = 1,
+    windings: int = 2,
     row_length: int = 64,
     bucket_slots: int = 2**15,
     init_size: int = 256,
@@ -533,7 +545,8 @@ def fit_em(
     :param priors: :class:`~bayes_cliff.maps.priors.Priors` (default ``Priors()``); K = ``priors.n_components``.
     :param key: ``jax.random`` key for the within-cell shuffle and k-means++ (required; same key, same map).
     :param max_iter: most EM iterations per cell; ``tol``: relative change of the log posterior to stop.
-    :param windings: W, 2π shifts on each side summed in the semi-wrapped normal.
+    :param windings: W, 2π shifts on each side of the conditional mean summed in the semi-wrapped normal
+        (:func:`sufficient_stats`; 2 is exact to float32 for σθ|ρ up to 2.5 rad).
     :param row_length: observations per row; ``bucket_slots``: observations per bucket (bounds peak memory;
         a cell larger than a bucket gets a bucket of its own, a new shape to compile).
     :param init_size: subsample per cell for k-means++; ``lloyd_iters``: Lloyd steps after it.
@@ -563,7 +576,7 @@ def initial_params(cells, priors: Priors | None = None, key: jax.Array | None = 
     if key is None:
         raise SettingsError("initial_params needs a jax.random key")
     priors = Priors() if priors is None else priors
-    opts = {"windings": 1, "row_length": 64, "bucket_slots": 2**15, "init_size": 256, "lloyd_iters": 10, "tol": 1e-5,
+    opts = {"windings": 2, "row_length": 64, "bucket_slots": 2**15, "init_size": 256, "lloyd_iters": 10, "tol": 1e-5,
             "round_steps": 20}
     opts.update(kwargs, max_iter=0, progress=False)
     params, _ = _run_buckets(as_ragged(cells, "initial_params"), priors, key, **opts)

@@ -23,7 +23,7 @@ from bayes_cliff.maps.cliffmap import CliffMap
 from bayes_cliff.maps.em import fit_em
 from bayes_cliff.maps.priors import Priors
 
-ENGINES = ("em", "svi")
+ENGINES = ("em", "svi", "laplace")
 
 
 @dataclass(frozen=True)
@@ -42,10 +42,10 @@ class GridSettings:
 class FitSettings:
     """``[fit]``: the per-cell fit."""
 
-    engine: str = "em"  #: "em" (MAP point map) or "svi" (posterior map, initialised from EM)
+    engine: str = "em"  #: "em" (MAP point map), "laplace" (posterior map, Laplace at EM's MAP) or "svi"
     max_iter: int = 200  #: most EM iterations per cell
     tol: float = 1e-5  #: EM stops when the log posterior changes by less than tol·max(|lp|, n_obs)
-    windings: int = 1  #: W, 2π shifts summed on each side in the semi-wrapped normal
+    windings: int = 2  #: W, 2π shifts summed on each side of θ's conditional mean given ρ (EM's E-step)
     init_size: int = 256  #: per-cell subsample for the k-means++ initialisation
     lloyd_iters: int = 10  #: Lloyd steps after k-means++
     row_length: int = 64  #: observations per row of the EM layout
@@ -54,6 +54,8 @@ class FitSettings:
     svi_steps: int = 1000  #: SVI optimisation steps
     svi_draws: int = 100  #: posterior draws kept in an SVI map
     svi_guide: str = "normal"  #: "normal" (mean field) or "lowrank"
+    select: str = "bic"  #: components per cell: "bic" (chosen by the data, maps/select.py) or "fixed" (K slots)
+    max_components: int = 5  #: with select = "bic": K_max, the slots EM fits before BIC chooses 1..K_max per cell
 
 
 @dataclass(frozen=True)
@@ -95,6 +97,10 @@ def _check_values(s: Settings, source: str) -> None:
         problems.append(f"[grid] min_count must be >= 1 (got {g.min_count})")
     if f.windings < 0 or f.max_iter < 0 or f.round_steps < 1 or f.row_length < 1 or f.init_size < 1:
         problems.append("[fit] windings and max_iter must be >= 0; round_steps, row_length and init_size >= 1")
+    if f.max_components < 1:
+        problems.append(f"[fit] max_components must be >= 1 (got {f.max_components})")
+    if f.select not in ("bic", "fixed"):
+        problems.append(f"[fit] select must be 'bic' or 'fixed' (got {f.select!r})")
     try:
         s.priors.check()
     except SettingsError as err:
@@ -112,6 +118,20 @@ def cells_of(trajectories, grid: GridSettings) -> RaggedCells:
     )
 
 
+def resolve(config, resolution=None, radius=None, priors=None, engine=None):
+    """(grid, priors, fit settings, engine) of a configuration with explicit overrides (as :func:`fit` uses)."""
+    s = settings(config)
+    grid = s.grid
+    if resolution is not None:
+        grid = dataclasses.replace(grid, resolution=float(resolution), radius=grid.radius)
+    if radius is not None:
+        grid = dataclasses.replace(grid, radius=float(radius))
+    engine = s.fit.engine if engine is None else engine
+    if engine not in ENGINES:
+        raise SettingsError(f"engine must be one of {', '.join(ENGINES)} (got {engine!r})")
+    return grid, (s.priors if priors is None else priors), s.fit, engine
+
+
 def fit(
     trajectories,
     *,
@@ -122,6 +142,10 @@ def fit(
     priors: Priors | None = None,
     config: dict[str, Any] | str | None = None,
     progress: bool = True,
+    format: str | None = None,
+    chunk_rows: int | None = None,
+    client=None,
+    return_stats: bool = False,
 ) -> CliffMap:
     """Fit a CLiFF map to trajectories.
 
@@ -133,9 +157,21 @@ def fit(
     :param key: ``jax.random`` key (required): same key, same map.
     :param priors: :class:`~bayes_cliff.maps.priors.Priors` (default: the configuration's ``[priors]``).
     :param config: a model configuration (dict from :func:`bayes_cliff.config.load` or a TOML path).
+    :param format: with a path or glob as ``trajectories``: the files' format; they are streamed file by file
+        (:func:`bayes_cliff.maps.stream.fit_stream`, memory bounded by the map, not the rows).
+    :param chunk_rows: stream in-memory trajectories this many rows at a time (EM only).
+    :param client: a ``dask.distributed.Client``: the same streamed fit, its blocks on the cluster's workers.
+    :param return_stats: return an :class:`~bayes_cliff.maps.mapstats.OnlineMap` (map + the per-cell sufficient
+        statistics :func:`bayes_cliff.update` needs) instead of the map (EM only).
     """
     if key is None:
         raise SettingsError("fit needs a jax.random key (key=jax.random.key(seed))")
+    if format is not None or chunk_rows is not None or client is not None or isinstance(trajectories, (str, list)):
+        from bayes_cliff.maps.distributed import fit_streamed
+
+        return fit_streamed(trajectories, format, resolution=resolution, radius=radius, engine=engine, key=key,
+                            priors=priors, config=config, progress=progress, chunk_rows=chunk_rows, client=client,
+                            return_stats=return_stats)
     s = settings(config)
     grid = s.grid
     if resolution is not None:
@@ -149,13 +185,24 @@ def fit(
     f = s.fit
     cells = cells_of(trajectories, grid)
     em_key, svi_key = jax.random.split(key)
-    cmap = fit_em(
-        cells, priors, em_key, max_iter=f.max_iter, tol=f.tol, windings=f.windings, row_length=f.row_length,
+    em_fit, em_priors = fit_em, priors
+    if f.select == "bic":  # K_max = [fit] max_components slots, then per cell the BIC choice (maps/select.py)
+        from bayes_cliff.maps.select import fit_selected as em_fit
+
+        em_priors = dataclasses.replace(priors, n_components=int(f.max_components))
+    cmap = em_fit(
+        cells, em_priors, em_key, max_iter=f.max_iter, tol=f.tol, windings=f.windings, row_length=f.row_length,
         bucket_slots=f.bucket_slots, init_size=f.init_size, lloyd_iters=f.lloyd_iters, round_steps=f.round_steps,
         progress=progress,
     )
+    if engine == "em" and return_stats:
+        from bayes_cliff.maps.stream import with_stats
+
+        return with_stats(cells, cmap, f, (grid.origin_x, grid.origin_y))
     if engine == "em":
         return cmap
+    if return_stats:
+        raise SettingsError("return_stats needs engine='em' (online updates work on point maps)")
     try:  # SVI needs optax; imported here so that the EM engine works without it
         from bayes_cliff.maps.svi import fit_svi
     except ImportError as err:
@@ -168,5 +215,9 @@ def fit(
         keep = [i for i, c in enumerate(np.asarray(cells.centres, np.float32).astype(np.float64).round(6).tolist())
                 if tuple(c) in have]
         cells = cells.take(np.asarray(keep))
-    return fit_svi(cells, init=cmap, priors=priors, key=svi_key, steps=f.svi_steps, num_draws=f.svi_draws,
+    if engine == "laplace":  # per-cell full-rank Laplace posterior at the MAP (maps/laplace.py)
+        from bayes_cliff.maps.laplace import fit_laplace
+
+        return fit_laplace(cells, cmap, em_priors, svi_key, num_draws=f.svi_draws, progress=progress)
+    return fit_svi(cells, init=cmap, priors=em_priors, key=svi_key, steps=f.svi_steps, num_draws=f.svi_draws,
                    guide=f.svi_guide, progress=progress)

@@ -4,10 +4,11 @@ There is no closed form for mixtures, so for every cell both maps cover
 
     KL(p‖q) ≈ (1/n) Σ_i [log p(x_i) − log q(x_i)],   x_i ~ p,
 
-with standard error sd/√n. The semi-wrapped densities are evaluated exactly (three windings), so the
-θ = 0/2π seam costs nothing. (``arviz.kl_divergence`` is a nearest-neighbour estimate in Euclidean
-space, blind to the seam, and is not used.) Cells are matched by their centre (within half a grid
-step); cells that only one map covers are kept and marked in ``coverage`` with KL left missing.
+with standard error sd/√n. The semi-wrapped densities are evaluated exactly (windings around the conditional
+mean of θ given ρ, :mod:`bayes_cliff.maps.distributions`), so the θ = 0/2π seam costs nothing.
+(``arviz.kl_divergence`` is a nearest-neighbour estimate in Euclidean space, blind to the seam, and is not used.)
+Cells are paired by centre distance, nearest first and one-to-one (within half a grid step, :func:`match_cells`);
+cells that only one map covers are kept and marked in ``coverage`` with KL left missing.
 
 Numerics: float32 log-densities are accurate to ~1e-6 relative, far below the Monte Carlo error of
 a few thousand draws; KL(p‖p) is exactly 0 because both terms are the same computation.
@@ -18,7 +19,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 import numpy as np
-import pandas as pd
+from scipy.spatial import cKDTree
 
 from bayes_cliff.maps.cliffmap import CliffMap
 from bayes_cliff.maps.distributions import swgmm
@@ -27,20 +28,34 @@ COVERAGE = ("both", "p_only", "q_only")
 
 
 def match_cells(p: CliffMap, q: CliffMap, tol: float | None = None):
-    """Pair cells of ``p`` and ``q`` by centre: returns (both_p, both_q, only_p, only_q) index arrays."""
+    """Pair cells of ``p`` and ``q`` by centre distance: returns (both_p, both_q, only_p, only_q) index arrays.
+
+    Two cells pair when their centres lie within ``tol`` [m] (Euclidean; default half the finer grid step), nearest
+    first and one-to-one: rounds of mutual nearest neighbours among the cells still unpaired (``cKDTree``), which
+    is the greedy matching by increasing distance. No cell pairs twice, whatever ``tol``; ``both_p`` is sorted.
+    """
     cp, cq = np.asarray(p.centres, np.float64), np.asarray(q.centres, np.float64)
-    tol = 0.5 * min(p.resolution, q.resolution) if tol is None else tol
-    if len(cp) == 0 or len(cq) == 0:
-        return (np.zeros(0, int), np.zeros(0, int), np.arange(len(cp)), np.arange(len(cq)))
-    step = max(tol * 2, 1e-9)
-    kp, kq = (pd.DataFrame(np.round(c / step).astype(np.int64), columns=["kx", "ky"]) for c in (cp, cq))
-    pairs = kp.reset_index(names="ip").merge(kq.reset_index(names="iq"), on=["kx", "ky"]).sort_values("ip")
-    both_p, both_q = pairs["ip"].to_numpy(int), pairs["iq"].to_numpy(int)
-    close = np.abs(cp[both_p] - cq[both_q]).max(1) <= tol
-    both_p, both_q = both_p[close], both_q[close]
-    only_p = np.setdiff1d(np.arange(len(cp)), both_p)
-    only_q = np.setdiff1d(np.arange(len(cq)), both_q)
-    return both_p, both_q, only_p, only_q
+    tol = 0.5 * min(p.resolution, q.resolution) if tol is None else float(tol)
+    pair_p, pair_q = [], []
+    free_p, free_q = np.arange(len(cp)), np.arange(len(cq))
+    bound = tol * (1 + 1e-9) + 1e-12
+    while len(free_p) and len(free_q):
+        dq, nq = cKDTree(cq[free_q]).query(cp[free_p], k=1, distance_upper_bound=bound)  # p -> nearest free q
+        dp, np_ = cKDTree(cp[free_p]).query(cq[free_q], k=1, distance_upper_bound=bound)  # q -> nearest free p
+        has = np.isfinite(dq)
+        ip = np.flatnonzero(has)
+        mutual = ip[np.isfinite(dp[nq[ip]]) & (np_[nq[ip]] == ip)]
+        if len(mutual) == 0:
+            break
+        pair_p.append(free_p[mutual])
+        pair_q.append(free_q[nq[mutual]])
+        free_p = np.setdiff1d(free_p, pair_p[-1])
+        free_q = np.setdiff1d(free_q, pair_q[-1])
+    both_p = np.concatenate(pair_p) if pair_p else np.zeros(0, int)
+    both_q = np.concatenate(pair_q) if pair_q else np.zeros(0, int)
+    order = np.argsort(both_p, kind="stable")
+    both_p, both_q = both_p[order].astype(int), both_q[order].astype(int)
+    return both_p, both_q, np.setdiff1d(np.arange(len(cp)), both_p), np.setdiff1d(np.arange(len(cq)), both_q)
 
 
 def _sub(m: CliffMap, idx):

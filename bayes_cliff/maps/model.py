@@ -153,8 +153,9 @@ def _fast_forward(weights, mu_theta, mu_rho, tril, theta, rho, mask, slots, wind
     const = logw + jnp.log(a) + jnp.log(c) - _LOG_2PI  # (C, K)
     q, d_theta, d_rho = [], [], []
     for k in range(weights.shape[-1]):
-        dt0 = wrap_pi(theta - mu_theta[:, k, None])
         dr = rho - mu_rho[:, k, None]
+        shift = -(b[:, k, None] / a[:, k, None]) * dr  # conditional mean of θ given ρ, relative to μθ
+        dt0 = shift + wrap_pi(theta - mu_theta[:, k, None] - shift)
         u2 = c[:, k, None] * dr
         base = b[:, k, None] * dr
         dts = [dt0 + TWO_PI * j for j in range(-windings, windings + 1)]
@@ -180,11 +181,12 @@ def _fast_forward(weights, mu_theta, mu_rho, tril, theta, rho, mask, slots, wind
 
 
 @partial(jax.custom_vjp, nondiff_argnums=(8,))
-def swgmm_loglik(weights, mu_theta, mu_rho, precision_tril, theta, rho, mask, slots=None, windings: int = 1):
+def swgmm_loglik(weights, mu_theta, mu_rho, precision_tril, theta, rho, mask, slots=None, windings: int = 2):
     """Per-cell SWGMM log-likelihood Σ_i log p(θ_i, ρ_i), shape (C,), with an exact gradient from sufficient stats.
 
-    Same density as :func:`bayes_cliff.maps.distributions.swgmm` (weights renormalised, θ residual wrapped then
-    2π·(−W..W) shifts). ``weights``, ``mu_theta`` [rad], ``mu_rho`` [m/s]: (C, K); ``precision_tril``: (C, K, 2, 2),
+    Same density as :func:`bayes_cliff.maps.distributions.swgmm` (weights renormalised; the θ residual is taken
+    around the conditional mean of θ given ρ, wrapped, then 2π·(−W..W) shifts: W = 2 is exact to float32 for
+    σθ|ρ up to 2.5 rad). ``weights``, ``mu_theta`` [rad], ``mu_rho`` [m/s]: (C, K); ``precision_tril``: (C, K, 2, 2),
     the lower Cholesky factor of Σ⁻¹; ``theta``, ``rho``, ``mask``: (C, N), observations last; ``slots`` (C, K)
     bool: the mixture uses only these slots, weights renormalised over them (None: all).
     The backward pass needs only the per-(cell, component) responsibility-weighted moments of the residuals

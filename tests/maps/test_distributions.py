@@ -138,3 +138,49 @@ def test_jit_pytree():
     d = SemiWrappedNormal(jnp.array([1.0, 1.0]), covariance_matrix=jnp.eye(2) * 0.1, windings=2)
     f = jax.jit(lambda dist, v: dist.log_prob(v))
     np.testing.assert_allclose(f(d, jnp.array([1.0, 1.0])), d.log_prob(jnp.array([1.0, 1.0])), rtol=1e-6)
+
+
+# ------------------------------------------------------------------------------------------------ windings
+def _direct_sum64(x, mu, cov, n_windings=21):
+    """log Σ_k N((θ + 2πk, ρ); μ, Σ) over k = −10..10 (21 windings), float64, no re-centring."""
+    from scipy.stats import multivariate_normal
+
+    half = n_windings // 2
+    dens = multivariate_normal(mu, cov).pdf
+    return np.log(sum(dens(x + np.array([TWO_PI * k, 0.0])) for k in range(-half, half + 1)))
+
+
+#: the published ATC map (atc-20121024-cliff.csv), location 1143: σθ = 4.7 rad, corr 0.98 with ρ
+ATC_1143 = (np.array([1.375, 1.687]), np.array([[22.098, 0.5082], [0.5082, 0.0121]]))
+
+
+def test_strongly_correlated_component_matches_a_direct_sum_of_21_windings():
+    """The conditional mean of θ given ρ moves by Σθρ/Σρρ·Δρ = 13 rad here: a sum around μθ finds no mass (−31.16
+    with W = 1); the density, centred on the conditional mean, gives the direct sum's −3.632."""
+    mu, cov = ATC_1143
+    x = np.array([1.921, 2.003])
+    want = _direct_sum64(x, mu, cov)
+    assert want == pytest.approx(-3.632, abs=5e-4)
+    for windings in (None, 1, 2):
+        d = SemiWrappedNormal(jnp.array(mu, jnp.float32), covariance_matrix=jnp.array(cov, jnp.float32),
+                              windings=windings)
+        assert float(d.log_prob(jnp.array(x, jnp.float32))) == pytest.approx(want, abs=2e-5)
+
+
+@pytest.mark.parametrize("sd_t, sd_r, corr", [(0.3, 0.2, 0.5), (1.5, 0.3, -0.9), (2.5, 0.2, 0.0), (4.0, 0.2, 0.3),
+                                              (4.7, 0.11, 0.98)])
+def test_exact_density_matches_direct_sum_everywhere(sd_t, sd_r, corr):
+    """windings=None is exact to float32 for every spread: narrow (winding sum) and wide (Fourier series) alike."""
+    rng = np.random.default_rng(0)
+    mu, cov = np.array([5.9, 1.2]), _cov(sd_t, sd_r, corr).astype(np.float64)
+    x = np.stack([rng.uniform(0, TWO_PI, 64), mu[1] + sd_r * rng.normal(0, 2.5, 64)], -1)
+    want = np.array([_direct_sum64(xi, mu, cov, 41) for xi in x])
+    d = SemiWrappedNormal(jnp.array(mu, jnp.float32), covariance_matrix=jnp.array(cov, jnp.float32))
+    got = np.asarray(d.log_prob(jnp.asarray(x, jnp.float32)), np.float64)
+    np.testing.assert_allclose(got, want, rtol=2e-6, atol=2e-5)
+
+
+def test_windings_needed():
+    from bayes_cliff.maps.distributions import windings_needed
+
+    assert windings_needed(0.5) == 1 and windings_needed(2.0) == 2 and windings_needed(3.5) == 3

@@ -88,3 +88,37 @@ def test_too_few_samples_rejected():
     p = _single([[0, 0]], [[1.0, 1.0]], [S1])
     with pytest.raises(ValueError):
         kl.kl_divergence(p, p, jax.random.key(0), n_samples=1)
+
+
+def _at(xs, ys=None):
+    xs = np.asarray(xs, np.float64)
+    ys = np.zeros_like(xs) if ys is None else np.asarray(ys, np.float64)
+    n = len(xs)
+    return _single(np.stack([xs, ys], -1), np.tile([1.0, 1.0], (n, 1)), np.tile(S1, (n, 1, 1)))
+
+
+@pytest.mark.parametrize("a, b, tol, paired", [
+    (0.4, 0.7, 0.5, True),  # 0.3 apart: within the tolerance (grid keys put them apart)
+    (0.1, 0.4, 0.5, True),
+    (0.5, 0.500001, 0.5, True),  # a rounding boundary between them (grid keys put them apart)
+    (0.0, 0.6, 0.5, False),
+    (0.0, 0.5, 0.5, True),  # exactly at the tolerance
+])
+def test_cells_pair_by_distance(a, b, tol, paired):
+    both_p, both_q, only_p, only_q = kl.match_cells(_at([a]), _at([b]), tol=tol)
+    assert (len(both_p) == 1) == paired and len(only_p) == len(only_q) == (0 if paired else 1)
+
+
+def test_a_wide_tolerance_pairs_nearest_first_and_never_one_cell_twice():
+    p = _at([0.0, 1.0, 2.0, 3.0])
+    q = _at([0.9, 2.05, 5.0])
+    both_p, both_q, only_p, only_q = kl.match_cells(p, q, tol=1.5)
+    assert len(set(both_p)) == len(both_p) and len(set(both_q)) == len(both_q)
+    assert dict(zip(both_p.tolist(), both_q.tolist(), strict=True)) == {1: 0, 2: 1}  # nearest first
+    assert only_p.tolist() == [0, 3] and only_q.tolist() == [2]
+    # a grid against itself shifted by a tenth: every cell pairs with its own neighbour, one-to-one
+    xs, ys = np.meshgrid(np.arange(6.0), np.arange(5.0))
+    g = _at(xs.ravel(), ys.ravel())
+    h = _at(xs.ravel() + 0.1, ys.ravel() - 0.1)
+    bp, bq, op, oq = kl.match_cells(g, h, tol=1.5)
+    assert (bp == bq).all() and len(bp) == 30 and len(op) == len(oq) == 0

@@ -41,3 +41,43 @@ def test_score_of_a_posterior_map_is_its_posterior_predictive():
     same = dataclasses.replace(post, means=jnp.stack([m.means] * 3))
     assert score(same, obs, radius=0.5)["loglik_mean"] == pytest.approx(score(m, obs, radius=0.5)["loglik_mean"],
                                                                           rel=1e-6)
+
+
+def test_penalised_mean_scores_uncovered_observations_under_the_fallback():
+    from scipy.stats import halfnorm
+
+    from bayes_cliff.maps.score import FALLBACK_SPEED_SD, fallback_logpdf
+
+    m = read_csv(FIXTURES / "maps" / "two_locations.csv")
+    obs = _observations()
+    res = score(m, obs, radius=0.5, return_logliks=True)
+    lp = np.asarray(m.log_prob(obs["heading"][:4] % (2 * np.pi), obs["speed"][:4], np.array([0, 0, 1, 1])))
+    fb = -np.log(2 * np.pi) + halfnorm(scale=FALLBACK_SPEED_SD).logpdf(1.0)  # the far observation, speed 1 m/s
+    assert float(fallback_logpdf(1.0)) == pytest.approx(fb, rel=1e-12)
+    assert res["loglik_mean_penalised"] == pytest.approx((lp.sum() + fb) / 5, rel=1e-6)
+    assert res["loglik_median"] == pytest.approx(np.median(lp), rel=1e-6)
+    assert res["n_below_minus20"] == int((lp < -20).sum())
+    assert np.isnan(res["logliks"][4]) and list(res["location"]) == [0, 0, 1, 1, -1]
+    # a map covering less cannot look better on the penalised mean than the fallback allows
+    smaller = m.take([0])
+    part = score(smaller, obs, radius=0.5)
+    fb3 = fallback_logpdf(obs["speed"][2:]).sum()
+    assert part["n_obs"] == 2 and part["loglik_mean_penalised"] == pytest.approx((lp[:2].sum() + fb3) / 5, rel=1e-6)
+
+
+def test_netcdf_map_with_an_indefinite_covariance_is_repaired_on_read(tmp_path):
+    import warnings
+
+    from bayes_cliff.errors import DataWarning
+    from bayes_cliff.maps.io import read, write
+
+    m = read_csv(FIXTURES / "maps" / "two_locations.csv")
+    bad = dataclasses.replace(m, covs=m.covs.at[0, 0].set(jnp.array([[0.1, 0.5], [0.5, 0.1]])))
+    write(bad, tmp_path / "bad.nc")
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        back = read(tmp_path / "bad.nc")
+    assert any(issubclass(w.category, DataWarning) and "positive definite" in str(w.message) for w in caught)
+    assert np.linalg.eigvalsh(np.asarray(back.covs, np.float64)).min() > 0
+    res = score(back, _observations(), radius=0.5)
+    assert np.isfinite(res["loglik_mean"])
