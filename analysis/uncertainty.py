@@ -2,16 +2,17 @@
 
 For each N in ``uncertainty_sizes`` (default 100 = scarce and 1000 = plenty) and a few nested draws:
 
-1. *Posterior map.* SVI over every cell at once (NumPyro, initialised from the EM map,
-   :func:`bayes_cliff.maps.svi.fit_svi`), ``svi_draws`` posterior draws. ArviZ summary (``az.summary`` on
+1. *Posterior map.* A per-cell Laplace approximation at the EM map (full-rank normal per cell in an
+   unconstrained parametrisation, :func:`bayes_cliff.maps.laplace.fit_laplace`; mean-field SVI was 7-18x too
+   narrow in heading against NUTS), ``svi_draws`` posterior draws. ArviZ summary (``az.summary`` on
    :func:`bayes_cliff.maps.posterior.posterior_datatree`, headings centred so that the summary is the circular one)
    of the busiest cells, plus circular mean / circular std of every cell's headings.
-2. *NUTS* on a handful of cells (chains started at the EM map): R-hat, bulk and tail ESS, and the posterior
-   sd NUTS gives next to SVI's (mean-field SVI tends to be over-confident).
+2. *NUTS* on a handful of cells (chains started at the EM map, draws relabelled to its components): R-hat,
+   bulk and tail ESS, and the posterior sd NUTS gives next to the posterior map's.
 3. *Posterior predictive check of velocities.* Held-out velocities (the test tracks) in the cells of the map:
    mean log predictive density, and the share inside the 50% / 90% highest-density region (HDR) of the cell's
    predictive distribution, for the point map (EM) and the posterior predictive (mixture over draws).
-4. *Calibration of predictions.* Rollouts on the test tracks with the EM map, the SVI posterior-mean map, and
+4. *Calibration of predictions.* Rollouts on the test tracks with the EM map, the posterior-mean map, and
    posterior-predictive rollouts (each sample with its own map draw): the probabilistic scores of
    ``bayes_cliff.evaluation`` (KDE NLL, energy score) and the coverage of the true position by the sample cloud
    (share of true positions inside the x% HDR of a leave-one-out KDE of the samples, and inside the radius
@@ -39,7 +40,8 @@ from bayes_cliff.evaluation import calibration
 
 TITLE = "Uncertainty: the Bayesian map, its diagnostics, and calibrated predictions"
 LEVELS = calibration.LEVELS
-METHOD_LABELS = {"em": "EM point map", "svi_mean": "SVI posterior mean", "svi_pp": "SVI posterior predictive"}
+METHOD_LABELS = {"em": "EM point map", "svi_mean": "posterior mean (Laplace)",
+                 "svi_pp": "posterior predictive (Laplace)"}
 METHOD_COLORS = {"em": "#1f6fb4", "svi_mean": "#9ecae1", "svi_pp": "#6a3d9a"}
 
 
@@ -65,16 +67,16 @@ def cells_for(ctx: Context, n: int, repetition: int, cmap):
 
 
 def posterior_map(ctx: Context, n: int, repetition: int):
-    """SVI posterior map (draw axis) of the nested draw (n, r), initialised from its EM map; cached."""
-    from bayes_cliff.maps import svi
+    """Laplace posterior map (draw axis) of the nested draw (n, r), at its EM map; cached."""
+    from bayes_cliff.maps.laplace import fit_laplace
 
     s = ctx.settings
-    settings = common.map_settings(ctx, n, repetition, engine="svi", steps=s.svi_steps, draws=s.svi_draws)
+    settings = common.map_settings(ctx, n, repetition, engine="laplace", draws=s.svi_draws)
 
     def compute():
         init = common.fit_map(ctx, n, repetition)
         cells = cells_for(ctx, n, repetition, init)
-        return svi.fit_svi(cells, init, s.priors(), common.key(s.seed, "svi", repetition, n), steps=s.svi_steps,
+        return fit_laplace(cells, init, s.priors(), common.key(s.seed, "laplace", repetition, n),
                            num_draws=s.svi_draws, progress=ctx.progress)
 
     return ctx.cache.get(f"map-svi-N{n}-r{repetition}", settings, compute, kind="map")
@@ -149,7 +151,8 @@ def nuts_diagnostics(ctx: Context, n: int, repetition: int, post) -> tuple[pd.Da
         init = common.fit_map(ctx, n, repetition)
         cells = cells_for(ctx, n, repetition, init)
         idx = pick_nuts_cells(init, s.nuts_cells)
-        dt = nuts.fit_nuts(cells, idx, s.priors(), common.key(s.seed, "nuts", repetition, n),
+        priors = dataclasses.replace(s.priors(), n_components=int(init.n_components))  # the map's K slots
+        dt = nuts.fit_nuts(cells, idx, priors, common.key(s.seed, "nuts", repetition, n),
                            num_warmup=s.nuts_warmup, num_samples=s.nuts_samples, num_chains=s.nuts_chains,
                            init=init)
         table = pd.DataFrame(az.summary(dt, var_names=["weights", "mu_theta", "mu_rho"]))
@@ -223,7 +226,7 @@ def prediction_calibration(ctx: Context, n: int, repetition: int, em, post) -> t
     """Scores and coverage of EM, SVI-mean and posterior-predictive rollouts on the test tracks; cached."""
     s = ctx.settings
     settings = {**common.eval_settings(ctx, what="calibration"), "em": common.map_settings(ctx, n, repetition),
-                "svi": common.map_settings(ctx, n, repetition, engine="svi", steps=s.svi_steps, draws=s.svi_draws),
+                "svi": common.map_settings(ctx, n, repetition, engine="laplace", draws=s.svi_draws),
                 "samples": s.calibration_samples}
 
     def compute():
@@ -249,7 +252,7 @@ def prediction_calibration(ctx: Context, n: int, repetition: int, em, post) -> t
 def velocity_check(ctx: Context, n: int, repetition: int, em, post) -> tuple[pd.DataFrame, pd.DataFrame]:
     s = ctx.settings
     settings = {**common.eval_settings(ctx, what="velocity-ppc"), "em": common.map_settings(ctx, n, repetition),
-                "svi": common.map_settings(ctx, n, repetition, engine="svi", steps=s.svi_steps, draws=s.svi_draws)}
+                "svi": common.map_settings(ctx, n, repetition, engine="laplace", draws=s.svi_draws)}
 
     def compute():
         rows, curves = [], []
@@ -384,11 +387,11 @@ def verdict(cal_sum: pd.DataFrame, ppc_sum: pd.DataFrame, small: int, compare: p
                    f"{v.loc['svi_pp', 'heldout_loglik']:.2f} vs {v.loc['em', 'heldout_loglik']:.2f}).")
     if compare is not None and len(compare) and "svi_theta_sd" in compare:
         ratio = float(np.nanmedian(compare["nuts_theta_sd"] / compare["svi_theta_sd"]))
-        out.append(f"In the NUTS cells the posterior sd of the mean headings is {ratio:.1f}x the SVI one (median "
-                   "over components): the mean-field SVI posterior is over-confident, so these posterior-predictive "
-                   "numbers are a lower bound on what the map's uncertainty adds"
-                   + (f" (NUTS itself has not converged here, R-hat up to {max_r_hat:.2f}: indicative only)."
-                      if max_r_hat > 1.1 else "."))
+        ratio = float(np.nanmedian(compare["svi_theta_sd"] / compare["nuts_theta_sd"]))
+        out.append(f"In the NUTS cells the posterior map's sd of the mean headings is {ratio:.2f}x the NUTS one "
+                   "(median over components; 1 = agreement)"
+                   + (f" (NUTS itself has not mixed on every cell here, R-hat up to {max_r_hat:.2f}: indicative only)."
+                      if max_r_hat > 1.01 else "."))
     return " ".join(out)
 
 
@@ -463,16 +466,16 @@ def run(ctx: Context) -> StageResult:
                         f"{p['nll_mean']:.2f} vs {e['nll_mean']:.2f} nats",
             "holds": bool(better)})
     text = (
-        f"Posterior maps by SVI ({s.svi_steps} steps, mean-field normal guide, {s.svi_draws} draws) for N = "
+        f"Posterior maps by a per-cell Laplace approximation at the EM map ({s.svi_draws} draws) for N = "
         f"{', '.join(map(str, s.uncertainty_sizes))} ({s.uncertainty_repetitions} nested draw(s) each); NUTS on "
         f"{s.nuts_cells} cell(s) ({s.nuts_chains} chains x {s.nuts_samples} draws after {s.nuts_warmup} warm-up). "
         f"Calibration: {s.calibration_samples} rollouts per person; posterior-predictive sample j uses map draw "
         "j mod D. Coverage is pooled over every (person, step) with at least 5 live samples. Headings are "
-        "summarised with circular statistics (ArviZ on centred angles; circular sd = sqrt(-2 ln R)). NUTS vs SVI: "
-        "posterior sd of each component's mean heading [rad] and speed [m/s] in the NUTS cells; R-hat above 1.01 "
-        "or a bulk ESS below ~100 means the chains have not mixed (label switching between the components of a "
-        "cell is the usual cause).\n\n" + verdict(cal_sum, ppc_sum, small, compare,
-                                                          float(nuts["r_hat"].max()) if len(nuts) else np.nan)
+        "summarised with circular statistics (ArviZ on centred angles; circular sd = sqrt(-2 ln R)). NUTS vs the "
+        "posterior map: posterior sd of each component's mean heading [rad] and speed [m/s] in the NUTS cells, NUTS "
+        "draws relabelled to the EM map's components; R-hat above 1.01 or a bulk ESS below ~400 means the chains "
+        "have not mixed (with relabelling, the remaining cause is a multimodal posterior of a many-component cell)."
+        "\n\n" + verdict(cal_sum, ppc_sum, small, compare, float(nuts["r_hat"].max()) if len(nuts) else np.nan)
     )
     return StageResult(
         name="uncertainty", title=TITLE, text=text,

@@ -1,7 +1,8 @@
-"""SVI posterior map of the whole ATC training day, and NUTS on a few of its cells.
+"""Posterior map of the whole ATC training day (Laplace, the default, or SVI), and NUTS on a few of its cells.
 
-    python benchmarks/bench_svi.py [--steps 1000] [--draws 100] [--guide normal|lowrank] [--nuts-cells 4]
-                                   [--chains 2] [--warmup 500] [--samples 500] [--no-nuts] [--save MAP.nc]
+    python benchmarks/bench_svi.py [--engine laplace|svi] [--steps 1000] [--draws 100] [--guide normal|lowrank]
+                                   [--nuts-cells 4] [--chains 2] [--warmup 500] [--samples 500] [--no-nuts]
+                                   [--save MAP.nc]
 
 Prints the input sizes (tracks, observations, cells, padded rows), then
 - EM (the initialisation): wall time;
@@ -26,6 +27,7 @@ import warnings
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--engine", default="laplace", choices=("laplace", "svi"))
     p.add_argument("--steps", type=int, default=1000)
     p.add_argument("--draws", type=int, default=100)
     p.add_argument("--guide", default="normal", choices=("normal", "lowrank"))
@@ -41,17 +43,20 @@ def main(argv=None) -> int:
     import numpyro
 
     numpyro.set_host_device_count(max(args.chains, 1))  # before JAX starts: one CPU device per chain
+    import dataclasses
+
     import arviz as az
     import jax
     import numpy as np
 
     from bayes_cliff.data.paths import shared_data_dir
     from bayes_cliff.data.readers import read
-    from bayes_cliff.maps.em import fit_em
     from bayes_cliff.maps.fit import GridSettings, cells_of
-    from bayes_cliff.maps.nuts import fit_nuts
+    from bayes_cliff.maps.laplace import fit_laplace
+    from bayes_cliff.maps.nuts import compare_sd, fit_nuts, mixing, sd_agreement
     from bayes_cliff.maps.posterior import centre_angles
     from bayes_cliff.maps.priors import Priors
+    from bayes_cliff.maps.select import fit_selected
     from bayes_cliff.maps.svi import fit_svi, make_buckets
 
     data = shared_data_dir() / "atc"
@@ -61,7 +66,7 @@ def main(argv=None) -> int:
         return 0
     key = jax.random.key(args.seed)
     k_em, k_svi, k_nuts = jax.random.split(key, 3)
-    priors = Priors()
+    priors = dataclasses.replace(Priors(), n_components=5)  # the default fit: BIC over K_max = 5 slots
     print(f"devices: {jax.local_device_count()} x {jax.devices()[0].platform}, cores: {os.cpu_count()}")
 
     t = time.perf_counter()
@@ -77,17 +82,23 @@ def main(argv=None) -> int:
     t = time.perf_counter()
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        em = fit_em(cells, priors, k_em, progress=False)
-    print(f"EM: {time.perf_counter() - t:.1f} s, {em.n_locations} locations, {em.n_active_components()} components")
+        em = fit_selected(cells, priors, k_em, progress=False)
+    print(f"EM (BIC, K_max 5): {time.perf_counter() - t:.1f} s, {em.n_locations} locations, "
+          f"{em.n_active_components()} components")
     if em.n_locations != cells.n_cells:  # EM dropped a cell whose fit was not finite
         have = {tuple(c) for c in np.asarray(em.centres, np.float64).round(4).tolist()}
         keep = [i for i, c in enumerate(np.asarray(cells.centres, np.float32).astype(np.float64).round(4).tolist())
                 if tuple(c) in have]
         cells = cells.take(np.asarray(keep))
 
-    t = time.perf_counter()
-    post, info = fit_svi(cells, em, priors, k_svi, steps=args.steps, num_draws=args.draws, guide=args.guide,
-                         return_info=True, progress=True)
+    t, cpu = time.perf_counter(), time.process_time()
+    if args.engine == "laplace":
+        post, linfo = fit_laplace(cells, em, priors, k_svi, num_draws=args.draws, return_info=True, progress=True)
+        print(f"Laplace ({args.draws} draws): {time.perf_counter() - t:.1f} s wall, {time.process_time() - cpu:.1f} s "
+              f"CPU, load {os.getloadavg()[0]:.1f}; {linfo}")
+    else:
+        post, info = fit_svi(cells, em, priors, k_svi, steps=args.steps, num_draws=args.draws, guide=args.guide,
+                             return_info=True, progress=True)
     total = time.perf_counter() - t
     mask = np.asarray(post.mask[0])
     th = centre_angles(np.asarray(post.means[..., 0]), sample_axes=(0,))
@@ -95,9 +106,10 @@ def main(argv=None) -> int:
     n_k = (np.asarray(post.weights).mean(0) * np.asarray(cells.counts)[:, None])[mask]
     slope_t = np.polyfit(np.log(n_k), np.log(sd_t), 1)[0]
     slope_r = np.polyfit(np.log(n_k), np.log(sd_r), 1)[0]
-    print(f"SVI ({args.guide}, {args.steps} steps, {args.draws} draws): total {total:.1f} s = compile "
-          f"{info.compile_s:.1f} s + run {info.run_s:.1f} s ({1e3 * info.run_s / max(args.steps, 1):.0f} ms/step); "
-          f"ELBO loss {info.losses[:10].mean():.6g} -> {info.losses[-10:].mean():.6g}")
+    if args.engine == "svi":
+        print(f"SVI ({args.guide}, {args.steps} steps, {args.draws} draws): total {total:.1f} s = compile "
+              f"{info.compile_s:.1f} s + run {info.run_s:.1f} s ({1e3 * info.run_s / max(args.steps, 1):.0f} "
+              f"ms/step); ELBO loss {info.losses[:10].mean():.6g} -> {info.losses[-10:].mean():.6g}")
     print(f"  posterior map: {post.n_draws} draws x {post.n_locations} locations, {int(mask.sum())} components; "
           f"median posterior sd: heading {np.median(sd_t):.4f} rad, speed {np.median(sd_r):.4f} m/s; "
           f"log sd vs log n_k slopes: {slope_t:.2f} (heading), {slope_r:.2f} (speed) (1/sqrt(n): -0.5)")
@@ -123,18 +135,10 @@ def main(argv=None) -> int:
     print(f"NUTS: cells {pick.tolist()} with {cells.counts[pick].tolist()} observations, {args.chains} chains x "
           f"({args.warmup} warmup + {args.samples} draws): {wall:.1f} s; max R-hat {worst_rhat:.3f}, "
           f"min bulk ESS {least_ess:.0f}, {div} divergences")
-    nuts_t = dt["posterior"]["mu_theta"].std(("chain", "draw")).values
-    nuts_r = dt["posterior"]["mu_rho"].std(("chain", "draw")).values
-    svi_t, svi_r = th.std(0)[pick], np.asarray(post.means[..., 1]).std(0)[pick]
-    worst = np.maximum(rhat["mu_theta"].values, rhat["mu_rho"].values)
-    for label, m in (("all used", active.values & mask[pick]),
-                     ("R-hat < 1.05", active.values & mask[pick] & (worst < 1.05))):
-        if not m.any():
-            continue
-        rt, rr = nuts_t[m] / svi_t[m], nuts_r[m] / svi_r[m]
-        print(f"  NUTS / SVI posterior sd, {label} ({int(m.sum())} components): heading median {np.median(rt):.2f} "
-              f"(range {rt.min():.2f}-{rt.max():.2f}), speed median {np.median(rr):.2f} "
-              f"(range {rr.min():.2f}-{rr.max():.2f})")
+    print(f"  mixing (relabelled draws, active slots): {mixing(dt)}")
+    table = compare_sd(dt, post, pick)
+    print(f"  posterior map sd / NUTS sd: {sd_agreement(table)}")
+    print(table.round(4).to_string(index=False))
     print(az.summary(dt, var_names=["mu_theta", "mu_rho", "weights"], kind="all").dropna().to_string())
     return 0
 

@@ -143,3 +143,23 @@ def posterior_datatree(posterior_map: CliffMap):
          "motion_ratio": ds["motion_ratio"], "count": ds["count"]},
     )
     return xr.DataTree.from_dict({"posterior": post, "constant_data": const}, name="posterior_map")
+
+
+def cells_for_map(cells, cmap: CliffMap):
+    """The cells of ``cells`` (``RaggedCells`` / ``CellObservations``) at the map's locations, in the map's order:
+    each location takes the gathered cell whose centre is nearest, within a quarter of the map's resolution.
+
+    Raises ``ValueError`` naming how many locations have no cell (the grid settings differ from the fit's)."""
+    from scipy.spatial import cKDTree
+
+    from bayes_cliff.maps.cells import as_ragged
+
+    cells = as_ragged(cells, "cells_for_map")
+    if cells.n_cells == 0:
+        raise ValueError("no gathered cell to match the map's locations with")
+    d, i = cKDTree(np.asarray(cells.centres, np.float64)).query(np.asarray(cmap.centres, np.float64))
+    missing = int((d > 0.25 * cmap.resolution).sum())
+    if missing:
+        raise ValueError(f"{missing} of the map's {cmap.n_locations} locations have no gathered cell within "
+                         f"{0.25 * cmap.resolution:g} m (grid settings differ from the fit's)")
+    return cells.take(i)

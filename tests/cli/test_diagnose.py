@@ -1,0 +1,55 @@
+"""``bayes-cliff diagnose``: NUTS on two cells vs a Laplace posterior map; JSON keys, files, point maps, bad input."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+import xarray as xr
+
+from bayes_cliff.cli import main as cli
+
+FAST = ["--cells", "2", "--warmup", "60", "--samples", "60", "--seed", "1", "--quiet"]
+
+
+@pytest.fixture(scope="module")
+def laplace_nc(data):
+    out = data["dir"] / "laplace.nc"
+    rc = cli.main(["fit", "--data", str(data["train"]), "--format", "csv", "--out", str(out), "--engine", "laplace",
+                   "--seed", "2", "--quiet"])
+    assert rc == 0
+    return out
+
+
+@pytest.mark.slow
+def test_diagnose_json_and_files(laplace_nc, data, tmp_path, capsys):
+    out = tmp_path / "diag"
+    rc = cli.main(["diagnose", "--map", str(laplace_nc), "--data", str(data["train"]), "--format", "csv",
+                   "--heldout", str(data["test"]), "--json", "--out", str(out), *FAST])
+    assert rc == 0
+    res = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    for k in ("cells", "share_r_hat_ok", "ess_bulk_min", "sd_ratio_median", "sd_ratio_within_1_5", "ppc_cover90"):
+        assert k in res
+    assert len(res["cells"]) == 2 and res["map_posterior"] is True
+    assert 0.0 <= res["share_r_hat_ok"] <= 1.0 and res["ess_bulk_min"] > 0
+    assert 0.1 < res["sd_ratio_median"] < 10 and 0.5 < res["ppc_cover90"] <= 1.0
+    dt = xr.open_datatree(out / "diagnose.nc")
+    assert {"posterior", "comparison"} <= set(dt.children)
+    assert (out / "diagnose.png").stat().st_size > 0
+
+
+@pytest.mark.slow
+def test_point_map_gives_nuts_only_diagnostics(fitted_csv, data, capsys):
+    rc = cli.main(["diagnose", "--map", str(fitted_csv), "--data", str(data["train"]), "--format", "csv", "--json",
+                   *FAST])
+    assert rc == 0
+    res = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert res["map_posterior"] is False and res["sd_ratio_median"] is None and res["share_r_hat_ok"] is not None
+
+
+def test_bad_options_are_one_line_errors(fitted_csv, data, capsys):
+    rc = cli.main(["diagnose", "--map", str(fitted_csv), "--data", str(data["train"]), "--format", "csv",
+                   "--cells", "0"])
+    assert rc == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--cells" in err[0]
