@@ -33,7 +33,7 @@ def test_shared_options_are_the_same_everywhere(command):
 
 def test_every_track_reading_command_has_data_and_format():
     readers = [c for c in cli.COMMANDS if "format" in _actions(c)]
-    assert set(readers) == {"info", "fit", "score", "train-lstm", "predict", "evaluate", "update"}
+    assert set(readers) == {"info", "fit", "score", "train-lstm", "predict", "evaluate", "update", "diagnose"}
 
 
 def test_unknown_format_is_argparse_one_line_exit_2(capsys):
@@ -56,7 +56,7 @@ def test_every_map_reading_command_takes_map_format():
     assert common.MAP_FORMAT_NAMES == MAP_FORMATS
     readers = [c for c in cli.COMMANDS if {"map", "map_p"} & set(_actions(c))]
     # update reads only a NetCDF map (a CSV holds no sufficient statistics): no CSV layout to choose
-    assert set(readers) - {"update"} == {"score", "predict", "kl"}
+    assert set(readers) - {"update"} == {"score", "predict", "kl", "diagnose"}
     readers.remove("update")
     for command in readers:
         action = _actions(command)["map_format"]
