@@ -98,8 +98,9 @@ def _agg_backend() -> None:
 
 def configure_process(args) -> WarningLog:
     """The process-wide state of a command run: Agg backend, warnings shown by a :class:`WarningLog` (none with
-    ``--quiet``), and for ``paper`` (unless ``--no-cache``) JAX's persistent compilation cache in
-    ``OUT/cache/jax``. Returns the log (:func:`command_state` restores the warning settings afterwards)."""
+    ``--quiet``), and JAX's persistent compilation cache: for ``paper`` (unless ``--no-cache``) in
+    ``OUT/cache/jax``, for the other commands that compile in :func:`jax_cache_folder`. Returns the log
+    (:func:`command_state` restores the warning settings afterwards)."""
     _agg_backend()
     log = WarningLog()
     warnings.showwarning = log.show
@@ -111,7 +112,41 @@ def configure_process(args) -> WarningLog:
         from analysis.runner import enable_compilation_cache
 
         enable_compilation_cache(Path(args.out) / "cache" / "jax")
+    elif args.command in JAX_CACHED:
+        folder = jax_cache_folder(os.environ)
+        if folder is not None:
+            _enable_jax_cache(folder)
     return log
+
+
+#: commands that compile JAX programs: they share a persistent compilation cache (:func:`jax_cache_folder`)
+JAX_CACHED = ("demo", "fit", "score", "train-lstm", "predict", "kl", "update", "diagnose")
+
+
+def jax_cache_folder(env) -> Path | None:
+    """Where the commands keep JAX's persistent compilation cache: ``$JAX_COMPILATION_CACHE_DIR``, else
+    ``$XDG_CACHE_HOME/bayes-cliff/jax`` (``~/.cache/bayes-cliff/jax``); None when ``BAYES_CLIFF_JAX_CACHE=0``.
+    A second ``predict`` of the same shapes then skips most compilation (ATC, 400 people: 12.8 s -> 6.0 s)."""
+    if env.get("BAYES_CLIFF_JAX_CACHE", "1") == "0":
+        return None
+    if env.get("JAX_COMPILATION_CACHE_DIR"):
+        return Path(env["JAX_COMPILATION_CACHE_DIR"])
+    base = Path(env["XDG_CACHE_HOME"]) if env.get("XDG_CACHE_HOME") else Path.home() / ".cache"
+    return base / "bayes-cliff" / "jax"
+
+
+def _enable_jax_cache(folder: Path) -> None:
+    """Point JAX's persistent compilation cache at ``folder`` (nothing if one is set or the folder cannot be made)."""
+    import jax
+
+    if jax.config.jax_compilation_cache_dir:
+        return
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+    except OSError:
+        return
+    jax.config.update("jax_compilation_cache_dir", str(folder))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
 
 
 @contextlib.contextmanager

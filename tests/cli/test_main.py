@@ -119,3 +119,13 @@ def test_entry_point_is_main():
 
     scripts = tomllib.loads((REPO / "pyproject.toml").read_text())["project"]["scripts"]
     assert scripts["bayes-cliff"] == "bayes_cliff.cli.main:main"
+
+
+def test_jax_cache_folder_follows_the_environment(tmp_path):
+    from bayes_cliff.cli.main import JAX_CACHED, jax_cache_folder
+
+    assert jax_cache_folder({"BAYES_CLIFF_JAX_CACHE": "0", "JAX_COMPILATION_CACHE_DIR": "/x"}) is None
+    assert jax_cache_folder({"JAX_COMPILATION_CACHE_DIR": str(tmp_path)}) == tmp_path
+    assert jax_cache_folder({"XDG_CACHE_HOME": str(tmp_path)}) == tmp_path / "bayes-cliff" / "jax"
+    assert jax_cache_folder({}).parts[-3:] == (".cache", "bayes-cliff", "jax")
+    assert "predict" in JAX_CACHED and "info" not in JAX_CACHED  # info and evaluate never import JAX for it
