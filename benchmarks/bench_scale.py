@@ -75,7 +75,7 @@ def run_one(argv: list[str]) -> int:
     from bayes_cliff.maps.io import write
 
     t0 = time.perf_counter()
-    worker_mb = 0.0
+    worker_mb, worker_all = 0.0, ""
     key = jax.random.key(0)
     if a.mode == "memory":
         tr = bc.Trajectories.concat([bc.read(f, "atc-1hz") for f in a.files])
@@ -87,12 +87,14 @@ def run_one(argv: list[str]) -> int:
 
         with open_client(a.workers) as client:
             cmap = bc.fit(a.files, format="atc-1hz", key=key, progress=False, client=client)
-            worker_mb = max(client.run(lambda: resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024).values())
+            peaks = client.run(lambda: resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024).values()
+            worker_mb = max(peaks)
+            worker_all = "/".join(f"{p:.0f}" for p in sorted(peaks))
     wall = time.perf_counter() - t0
     if a.out:
         write(cmap, a.out)
     print(json.dumps({"wall_s": wall, "peak_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
-                      "worker_peak_mb": worker_mb, "cells": cmap.n_locations,
+                      "worker_peak_mb": worker_mb, "worker_peaks_mb": worker_all, "cells": cmap.n_locations,
                       "components": cmap.n_active_components()}))
     return 0
 
@@ -163,8 +165,11 @@ def cmd_dask(args) -> int:
             diff = max(float(np.abs(np.asarray(getattr(m, f)) - np.asarray(getattr(ref, f))).max())
                        for f in ("weights", "means", "covs")) if same else float("nan")
             print(f"{k}: same cells and components {same}, largest parameter difference {diff:.3g}")
+            for r in rows:  # the maps compared are those of the last repeat
+                if (r["mode"], r["workers"]) == k and r["repeat"] == args.repeats - 1:
+                    r.update(same_as_stream=same, max_param_diff=diff)
     RESULTS.mkdir(exist_ok=True)
-    pd.DataFrame(rows).to_csv(RESULTS / "scale_dask.csv", index=False)
+    pd.DataFrame(rows).to_csv(RESULTS / f"scale_dask_{args.days}d.csv", index=False)
     return 0
 
 
@@ -205,7 +210,7 @@ def cmd_update(args) -> int:
     print(f"start map (hours 9-11): {time.perf_counter() - t0:.1f} s, {start.map.n_locations} cells; load {_load()}")
     sc = score(start.map, test[12])
     rows.append({"after": "9-11", "test_hour": 12, "method": "fit", "decay": None, "loglik": sc["loglik_mean"],
-                 "n_obs": sc["n_obs"], "wall_s": time.perf_counter() - t0})
+                 "n_obs": sc["n_obs"], "wall_s": time.perf_counter() - t0, "load": _load()})
     online = {d: start for d in args.decays}
     for h in (13, 14, 15, 16):
         hist.append(h)
@@ -216,14 +221,15 @@ def cmd_update(args) -> int:
         t_refit = time.perf_counter() - t0
         s_refit = score(refit, test[th])
         rows.append({"after": f"+{h}", "test_hour": th, "method": "refit", "decay": None,
-                     "loglik": s_refit["loglik_mean"], "n_obs": s_refit["n_obs"], "wall_s": t_refit})
+                     "loglik": s_refit["loglik_mean"], "n_obs": s_refit["n_obs"], "wall_s": t_refit,
+                     "load": _load()})
         for d in args.decays:
             t0 = time.perf_counter()
             online[d] = update(online[d], train[h], decay=d, key=jax.random.fold_in(key, h))
             t_up = time.perf_counter() - t0
             s = score(online[d].map, test[th])
             rows.append({"after": f"+{h}", "test_hour": th, "method": "update", "decay": d, "loglik": s["loglik_mean"],
-                         "n_obs": s["n_obs"], "wall_s": t_up})
+                         "n_obs": s["n_obs"], "wall_s": t_up, "load": _load()})
             print(f"+{h} -> test {th}: decay {d:g}: {s['loglik_mean']:.4f} nats/obs ({s['n_obs']} obs) in {t_up:.1f} s;"
                   f" refit {s_refit['loglik_mean']:.4f} in {t_refit:.1f} s", flush=True)
     # hour 9 -> 10: our fit of hour 9 against the published online map of hour 9
@@ -253,12 +259,14 @@ def cmd_plot(args) -> int:
         g = g.sort_values("rows")
         a1.plot(g["rows"] / 1e6, g["wall_s"], "o-", label=mode)
         a2.plot(g["rows"] / 1e6, g["peak_mb"] / 1024, "o-", label=mode)
-    dask = RESULTS / "scale_dask.csv"
-    if dask.exists():
+    seen = set()
+    for dask in sorted(RESULTS.glob("scale_dask_*d.csv")):
         d = pd.read_csv(dask)
         d = d[d["mode"] == "dask"].groupby("workers").agg(rows=("rows", "first"), wall_s=("wall_s", "median"))
         for w, r in d.iterrows():
-            a1.plot(r["rows"] / 1e6, r["wall_s"], "s", label=f"dask, {w} worker(s)")
+            label = None if w in seen else f"dask, {w} worker(s)"
+            seen.add(w)
+            a1.plot(r["rows"] / 1e6, r["wall_s"], "s", color=f"C{2 + int(w)}", label=label)
     a1.set(xlabel="rows [millions]", ylabel="wall time [s]", title="time")
     a2.set(xlabel="rows [millions]", ylabel="peak RSS [GB]", title="memory", ylim=(0, None))
     a2.axhline(1.2, color="grey", ls=":", lw=1)

@@ -15,8 +15,12 @@ seen, centred on its means) and a new batch of trajectories:
   :func:`~.em.fit_em` (k-means++ seeded by ``key``);
 * **untouched cells** keep their mixtures (their statistics decay with the rest).
 
-Components are never born in a visited cell (a slot pruned stays pruned); a cell whose flow changes completely
-needs a refit. Cells with fewer than ``min_count`` moving samples in one batch that are not in the map are left
+**Births** (``births=True``, the default): the BIC choice of :mod:`~.select` leaves cells seen little with one
+component, and stepwise EM alone never adds one. So the visited cells are also fitted on the new samples alone
+(:func:`~.stream.fit_cells`, the ``[fit]`` selection), their heaviest components fill the cell's dead slots (up to
+K_max), stepwise EM runs from that start too, and per cell the result with the smaller BIC
+(−2·log-likelihood + (6K − 1) log N, old data by their decayed statistics) is kept (:func:`update_with_births`).
+Cells with fewer than ``min_count`` moving samples in one batch that are not in the map are left
 out (as in a fit of that batch alone).
 """
 
@@ -78,7 +82,8 @@ def old_part(n, s2c, params: EMParams):
 @partial(jax.jit, static_argnames=("windings",))
 def _stepwise(values, mask, row_cell, params0: EMParams, n0, s1_0, s2_0, count, prior: PriorArrays, tol, max_iter,
               *, windings: int):
-    """EM on the new rows with the old statistics fixed; returns (params, iterations per cell, converged)."""
+    """EM on the new rows with the old statistics fixed; returns (params, iterations per cell, converged, the
+    final log-likelihood part of the objective per cell: new log-likelihood + old part, no prior)."""
     c = params0.weights.shape[0]
     n_eff = jnp.maximum(count, 1.0)
 
@@ -109,7 +114,10 @@ def _stepwise(values, mask, row_cell, params0: EMParams, n0, s1_0, s2_0, count, 
 
     init = (jnp.int32(0), params0, jnp.full(c, -jnp.inf), count <= 0, jnp.zeros(c, jnp.int32))
     out = lax.while_loop(cond, body, init)
-    return out[1], out[4], out[3]
+    final = out[1]
+    st = sufficient_stats(values, mask, row_cell, final, c, windings)
+    s2o = recentre(n0, s1_0, s2_0, params0.means, final.means)[1]
+    return final, out[4], out[3], st.loglik + old_part(n0, s2o, final)
 
 
 def _pad(a, n, fill=0):
@@ -118,9 +126,10 @@ def _pad(a, n, fill=0):
 
 
 def update_visited(cells: RaggedCells, cmap: CliffMap, stats: MapStats, priors, fit_settings, *, max_iter: int,
-                   tol: float) -> tuple[CliffMap, MapStats, np.ndarray]:
+                   tol: float) -> tuple[CliffMap, MapStats, np.ndarray, np.ndarray]:
     """Stepwise EM of the map's cells (``cmap``/``stats``, already decayed) on their new samples ``cells`` (same
-    order); returns the updated map, its statistics and the EM iterations per cell."""
+    order); returns the updated map, its statistics, the EM iterations per cell and the final log-likelihood
+    (new samples + old part, nats, (C,))."""
     c = cells.n_cells
     cp, packed = _next_pow2(max(c, 1)), pack_rows(cells, fit_settings.row_length)
     rp = max(128, _next_pow2(len(packed.row_cell)))
@@ -130,7 +139,7 @@ def update_visited(cells: RaggedCells, cmap: CliffMap, stats: MapStats, priors, 
     params0 = EMParams(f32(_pad(cmap.weights, cp)), f32(_pad(cmap.means, cp)), f32(covs),
                        jnp.asarray(_pad(np.asarray(cmap.mask), cp, False)))
     count = _pad(stats.count + cells.counts, cp)
-    params, n_iter, _ = _stepwise(
+    params, n_iter, _, obj = _stepwise(
         jnp.asarray(_pad(packed.values, rp)), jnp.asarray(_pad(packed.mask, rp, False)),
         jnp.asarray(_pad(packed.row_cell, rp)), params0, f32(_pad(stats.n, cp)), f32(_pad(stats.s1, cp)),
         f32(_pad(stats.s2, cp)), f32(count), PriorArrays.of(priors), jnp.float32(tol), jnp.int32(max_iter),
@@ -148,7 +157,7 @@ def update_visited(cells: RaggedCells, cmap: CliffMap, stats: MapStats, priors, 
     live = np.asarray(new.mask)
     st = stats._replace(n=np.where(live, n_old + n, 0.0), s1=np.where(live[..., None], s1o + s1, 0.0),
                         s2=np.where(live[..., None, None], s2o + s2, 0.0))
-    return new, st, np.asarray(n_iter)[:c]
+    return new, st, np.asarray(n_iter)[:c], np.asarray(obj, np.float64)[:c]
 
 
 def sort_components(cmap: CliffMap) -> tuple[CliffMap, np.ndarray]:
@@ -168,6 +177,69 @@ def sort_components(cmap: CliffMap) -> tuple[CliffMap, np.ndarray]:
     covs = np.where(mask[..., None, None], covs, np.eye(2))
     f32 = lambda a: jnp.asarray(a, jnp.float32)  # noqa: E731
     return dataclasses.replace(cmap, weights=f32(w), means=f32(means), covs=f32(covs), mask=jnp.asarray(mask)), order
+
+
+# ------------------------------------------------------------------------------------------------ births
+def birth_start(cmap: CliffMap, stats: MapStats, fresh: CliffMap, n_new) -> tuple[CliffMap, MapStats]:
+    """A start with components born in visited cells: each cell's live components (sorted by weight, their
+    statistics with them) followed, in its dead slots, by the heaviest components of ``fresh`` (the same cells
+    fitted on the new samples alone); weights by effective counts, old N·w_k and new n_new·w_j. Slots as ``cmap``."""
+    old, perm = sort_components(cmap)
+    new, _ = sort_components(fresh)
+    k, k2 = old.n_components, new.n_components
+    live = np.asarray(old.mask).sum(1)
+    slot = np.arange(k)[None, :] - live[:, None]  # the fresh component that fills slot s of a cell
+    idx = np.clip(slot, 0, k2 - 1)
+    born = (slot >= 0) & (slot < k2)
+    born &= np.take_along_axis(np.asarray(new.mask), idx, 1)
+
+    def pick(a_old, a_new):
+        a_old, a_new = np.asarray(a_old), np.asarray(a_new)
+        got = np.take_along_axis(a_new, idx.reshape(idx.shape + (1,) * (a_new.ndim - 2)), 1)
+        return np.where(born.reshape(born.shape + (1,) * (a_new.ndim - 2)), got, a_old)
+
+    n_old = np.asarray(stats.count, np.float64)[:, None]
+    w = np.where(np.asarray(old.mask), np.asarray(old.weights) * n_old, 0.0)
+    w = pick(w, np.asarray(new.weights) * np.asarray(n_new, np.float64)[:, None])
+    mask = np.asarray(old.mask) | born
+    w = np.where(mask, w, 0.0)
+    w = w / np.maximum(w.sum(1, keepdims=True), 1e-30)
+    f32 = lambda a: jnp.asarray(a, jnp.float32)  # noqa: E731
+    start = dataclasses.replace(old, weights=f32(w), means=f32(pick(old.means, new.means)),
+                                covs=f32(pick(old.covs, new.covs)), mask=jnp.asarray(mask))
+    take = lambda a: np.take_along_axis(a, perm.reshape(perm.shape + (1,) * (a.ndim - 2)), 1)  # noqa: E731
+    return start, stats._replace(n=take(stats.n), s1=take(stats.s1), s2=take(stats.s2))
+
+
+def bic(loglik, cmap: CliffMap, count) -> np.ndarray:
+    """−2 log-likelihood + (6K − 1) log N per cell (K live components, N effective moving samples)."""
+    k = np.asarray(cmap.mask).sum(1)
+    return -2.0 * np.asarray(loglik, np.float64) + (6 * k - 1) * np.log(np.maximum(np.asarray(count, np.float64), 2))
+
+
+def update_with_births(cells: RaggedCells, cmap: CliffMap, stats: MapStats, priors, fit_settings, key, *,
+                       max_iter: int, tol: float, k_max: int) -> tuple[CliffMap, MapStats]:
+    """:func:`update_visited` from the map's mixtures and, in the cells with a free slot, again from the cell's
+    mixture plus components born from a fit of the new samples alone (:func:`~.stream.fit_cells`, the ``[fit]``
+    selection; :func:`birth_start`); per cell the result with the smaller BIC (:func:`bic`, old statistics
+    counted at their decayed weight) is kept. (Trying births only where the new samples' own fit has more
+    components than the cell was faster but missed the 0.02 nats/obs target at two of four ATC hours.)"""
+    if cmap.n_components < k_max:
+        cmap, stats = _pad_components(cmap, stats, k_max)
+    kept, kept_st, _, ll_kept = update_visited(cells, cmap, stats, priors, fit_settings, max_iter=max_iter, tol=tol)
+    fresh = fit_cells(cells, cells.counts, priors, fit_settings, key).map
+    live = np.asarray(cmap.mask).sum(1)
+    cand = np.flatnonzero(live < cmap.n_components)  # (a full cell's birth start is its own mixture)
+    if len(cand) == 0:
+        return kept, kept_st
+    sub = cells.take(cand)
+    start, start_st = birth_start(cmap.take(cand), stats.take(cand), fresh.take(cand), sub.counts)
+    born, born_st, _, ll_born = update_visited(sub, start, start_st, priors, fit_settings, max_iter=max_iter,
+                                               tol=tol)
+    count = stats.count[cand] + sub.counts
+    win = cand[bic(ll_born, born, count) < bic(ll_kept[cand], kept.take(cand), count)]
+    at = np.searchsorted(cand, win)
+    return _put(kept, win, born.take(at)), _put_stats(kept_st, win, born_st.take(at))
 
 
 # ------------------------------------------------------------------------------------------------ the update
@@ -224,7 +296,7 @@ def _batch_cells(members, keys, grid) -> RaggedCells:
 
 def update(online: OnlineMap, trajectories, *, decay: float = DEFAULT_DECAY, key: jax.Array | None = None,
            config=None, priors=None, resolution: float | None = None, radius: float | None = None, origin=None,
-           max_iter: int = 200, tol: float | None = None, progress: bool = False) -> OnlineMap:
+           max_iter: int = 50, tol: float | None = None, births: bool = True, progress: bool = False) -> OnlineMap:
     """Update a map with a new batch of trajectories from its sufficient statistics (module docstring).
 
     :param online: an :class:`~bayes_cliff.maps.mapstats.OnlineMap` (``bc.fit(..., return_stats=True)``,
@@ -234,8 +306,12 @@ def update(online: OnlineMap, trajectories, *, decay: float = DEFAULT_DECAY, key
     :param key: ``jax.random`` key for the k-means++ start of new cells (required).
     :param config: model configuration ([grid] min_count/min_speed, [priors], [fit]); ``resolution``,
         ``radius``, ``origin``: only to check that the batch is meant for the map's grid.
-    :param max_iter: most stepwise-EM iterations; ``tol``: relative change of the objective to stop (default
+    :param max_iter: most stepwise-EM iterations (50: an update need not converge, the next one goes on from
+        it; a cell whose born components keep splitting would otherwise hold every cell for 200); ``tol``:
+        relative change of the objective to stop (default
         the ``[fit] tol``).
+    :param births: let visited cells gain components (:func:`update_with_births`: the cells are also fitted on
+        the new samples alone, and per cell BIC keeps the stepwise result with or without the born components).
     :returns: the updated :class:`OnlineMap` (the input is not changed).
     """
     from bayes_cliff.maps.fit import resolve
@@ -271,7 +347,16 @@ def update(online: OnlineMap, trajectories, *, decay: float = DEFAULT_DECAY, key
     if len(visit):
         cells = _batch_cells(members, keys[visit], grid)
         old = stats.take(visit)._replace(count=stats.count[visit] - cells.counts)
-        new_map, new_stats, _ = update_visited(cells, cmap.take(visit), old, priors, fset, max_iter=max_iter, tol=tol)
+        if births:
+            k_max = int(fset.max_components) if getattr(fset, "select", "fixed") == "bic" else priors.n_components
+            new_map, new_stats = update_with_births(cells, cmap.take(visit), old, priors, fset,
+                                                    jax.random.fold_in(key, 1), max_iter=max_iter, tol=tol,
+                                                    k_max=max(k_max, cmap.n_components))
+        else:
+            new_map, new_stats, _, _ = update_visited(cells, cmap.take(visit), old, priors, fset, max_iter=max_iter,
+                                                      tol=tol)
+        if new_map.n_components > cmap.n_components:
+            cmap, stats = _pad_components(cmap, stats, new_map.n_components)
         parts[0] = (keys, _put(cmap, visit, new_map), _put_stats(stats, visit, new_stats))
     fresh = ~in_map & (members.moving >= grid.min_count)
     if fresh.any():

@@ -117,3 +117,32 @@ def test_empty_batch_leaves_the_map_unchanged(online):
         out = update(online, empty, key=jax.random.key(0))
     assert out is online
     assert any(issubclass(x.category, DataWarning) and "unchanged" in str(x.message) for x in w)
+
+
+def _flow(rng, n, heading):
+    """n moving samples near (0.5, 0.5) m heading ``heading`` rad at ~1 m/s (a flat batch)."""
+    return {"x": rng.uniform(0.3, 0.7, n), "y": rng.uniform(0.3, 0.7, n),
+            "heading": np.mod(heading + 0.1 * rng.normal(size=n), 2 * np.pi), "speed": 1.0 + 0.1 * rng.normal(size=n)}
+
+
+def test_a_visited_cell_gains_the_component_of_a_new_flow():
+    """One flow first (BIC: one component per cell); a batch with the opposite flow as well: with births the
+    cell gains a component near π (BIC prefers it by far), without births it keeps one."""
+    rng = np.random.default_rng(0)
+    first = _flow(rng, 400, 0.0)
+    start = bc.fit(first, key=jax.random.key(0), return_stats=True, progress=False, resolution=1.0)
+    assert np.asarray(start.map.mask).sum(1).max() == 1
+    a, b = _flow(rng, 200, 0.0), _flow(rng, 200, np.pi)
+    batch = {k: np.concatenate([a[k], b[k]]) for k in a}
+    kw = dict(decay=1.0, key=jax.random.key(1))
+    born = update(start, batch, **kw)
+    kept = update(start, batch, births=False, **kw)
+    assert np.asarray(kept.map.mask).sum(1).max() == 1
+    live = np.asarray(born.map.mask)
+    assert live.sum(1).max() == 2
+    c = int(np.argmax(live.sum(1)))
+    theta = np.asarray(born.map.means)[c, live[c], 0]
+    off = np.abs(np.angle(np.exp(1j * (theta[:, None] - np.array([0.0, np.pi])[None, :]))))
+    assert np.sort(off.min(1)).max() < 0.1 and set(off.argmin(1)) == {0, 1}  # one near 0, one near π
+    w = np.asarray(born.map.weights)[c, live[c]]
+    np.testing.assert_allclose(np.sort(w), [0.25, 0.75], atol=0.05)  # 200 of 800 samples in the new flow
