@@ -172,17 +172,7 @@ def fit(
         return fit_streamed(trajectories, format, resolution=resolution, radius=radius, engine=engine, key=key,
                             priors=priors, config=config, progress=progress, chunk_rows=chunk_rows, client=client,
                             return_stats=return_stats)
-    s = settings(config)
-    grid = s.grid
-    if resolution is not None:
-        grid = dataclasses.replace(grid, resolution=float(resolution), radius=grid.radius)
-    if radius is not None:
-        grid = dataclasses.replace(grid, radius=float(radius))
-    priors = s.priors if priors is None else priors
-    engine = s.fit.engine if engine is None else engine
-    if engine not in ENGINES:
-        raise SettingsError(f"engine must be one of {', '.join(ENGINES)} (got {engine!r})")
-    f = s.fit
+    grid, priors, f, engine = resolve(config, resolution, radius, priors, engine)
     cells = cells_of(trajectories, grid)
     em_key, svi_key = jax.random.split(key)
     em_fit, em_priors = fit_em, priors
