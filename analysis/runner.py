@@ -470,21 +470,6 @@ def make_context(settings: PaperSettings, out: str | Path, *, data_dir: str | Pa
                    data_dir=None if data_dir is None else Path(data_dir), progress=progress)
 
 
-def enable_compilation_cache(folder: Path) -> None:
-    """JAX's persistent compilation cache (``$JAX_COMPILATION_CACHE_DIR`` if set, else ``folder``): a rerun
-    skips most compilation, the largest fixed cost of the quick run."""
-    import os
-
-    import jax
-
-    if jax.config.jax_compilation_cache_dir:
-        return
-    path = os.environ.get("JAX_COMPILATION_CACHE_DIR") or str(folder)
-    Path(path).mkdir(parents=True, exist_ok=True)
-    jax.config.update("jax_compilation_cache_dir", path)
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
-
-
 def analysis_module(name: str):
     """The stage module ``analysis.<name>``."""
     return importlib.import_module(f"analysis.{name}")

@@ -108,14 +108,13 @@ def configure_process(args) -> WarningLog:
         warnings.simplefilter("ignore")
     else:  # every repeat reaches the log, which shows a kind once and counts the rest
         warnings.filterwarnings("always", category=UserWarning)
-    if args.command == "paper" and not getattr(args, "no_cache", False):
-        from analysis.runner import enable_compilation_cache
-
-        enable_compilation_cache(Path(args.out) / "cache" / "jax")
+    if args.command == "paper":
+        if not getattr(args, "no_cache", False):  # the run's own cache folder, unless the environment names one
+            enable_jax_cache(Path(os.environ.get("JAX_COMPILATION_CACHE_DIR") or Path(args.out) / "cache" / "jax"))
     elif args.command in JAX_CACHED:
         folder = jax_cache_folder(os.environ)
         if folder is not None:
-            _enable_jax_cache(folder)
+            enable_jax_cache(folder)
     return log
 
 
@@ -135,7 +134,7 @@ def jax_cache_folder(env) -> Path | None:
     return base / "bayes-cliff" / "jax"
 
 
-def _enable_jax_cache(folder: Path) -> None:
+def enable_jax_cache(folder: Path) -> None:
     """Point JAX's persistent compilation cache at ``folder`` (nothing if one is set or the folder cannot be made)."""
     import jax
 

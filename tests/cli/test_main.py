@@ -73,18 +73,19 @@ def test_a_warning_during_a_progress_bar_starts_its_own_line(data, tmp_path, cap
         assert m.start() == 0 or err[m.start() - 1] in "\r\n", repr(err[max(0, m.start() - 60):m.end() + 20])
 
 
-def test_only_paper_enables_the_compilation_cache(monkeypatch, tmp_path):
-    import analysis.runner as runner
-
+def test_compilation_cache_folder_per_command(monkeypatch, tmp_path):
     calls = []
     monkeypatch.setattr(warnings, "showwarning", warnings.showwarning)
-    monkeypatch.setattr(runner, "enable_compilation_cache", calls.append)
+    monkeypatch.setattr(cli, "enable_jax_cache", calls.append)
+    monkeypatch.delenv("JAX_COMPILATION_CACHE_DIR", raising=False)
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
     with warnings.catch_warnings():
-        cli.configure_process(types.SimpleNamespace(command="fit", out=str(tmp_path)))
+        cli.configure_process(types.SimpleNamespace(command="info", out=None))
         cli.configure_process(types.SimpleNamespace(command="paper", out=str(tmp_path), no_cache=True))
         assert calls == []
+        cli.configure_process(types.SimpleNamespace(command="fit", out=str(tmp_path)))
         cli.configure_process(types.SimpleNamespace(command="paper", out=str(tmp_path), no_cache=False))
-    assert calls == [tmp_path / "cache" / "jax"]
+    assert calls == [tmp_path / "xdg" / "bayes-cliff" / "jax", tmp_path / "cache" / "jax"]
 
 
 def _process_state_calls(path: Path) -> list[str]:
@@ -104,7 +105,7 @@ def _process_state_calls(path: Path) -> list[str]:
 def test_library_code_changes_no_process_state():
     files = sorted((REPO / "bayes_cliff").rglob("*.py")) + sorted((REPO / "analysis").glob("*.py"))
     found = [c for f in files for c in _process_state_calls(f)]
-    allowed = {"bayes_cliff/cli/main.py", "analysis/runner.py"}  # runner: enable_compilation_cache, called by main
+    allowed = {"bayes_cliff/cli/main.py"}
     assert [c for c in found if c.split(":")[0] not in allowed] == []
 
 
