@@ -14,8 +14,9 @@ People: the ``_test`` tracks of at least 15 s that the default mode's selection 
   :func:`~bayes_cliff.loops.rollout.rollout_loop_lasting`, one particle, step and try at a time) on
   ``--loop-people`` people and the ratio jitted / loop per particle-step;
 - the wall and CPU time of whole ``bayes-cliff predict`` processes (``--preset atc-paper --min-duration 15`` on
-  every ``_test`` file: reading, selection, compilation, rollouts, Parquet), both modes with a cold compilation
-  cache, and the default mode again with a warm persistent cache (``JAX_COMPILATION_CACHE_DIR``).
+  the ``_test`` rows of the same ``--people`` people: reading, selection, compilation, rollouts, Parquet), both
+  modes cold (no persistent cache: ``BAYES_CLIFF_JAX_CACHE=0``), and the default mode again with a warm
+  persistent cache (``JAX_COMPILATION_CACHE_DIR``).
 
 Every timing line carries the 1-minute load average (the machine is shared): not a timed test.
 """
@@ -54,11 +55,14 @@ def _timed(f, repeat: int) -> tuple[float, float]:
 
 
 def _process(cmd: list[str], cache: str | None) -> tuple[float, float, str]:
-    """Wall [s], CPU of the child [s] and first stdout line of a process (``cache``: JAX's persistent cache dir)."""
+    """Wall [s], CPU of the child [s] and first stdout line of a process (``cache``: JAX's persistent cache dir;
+    None: no persistent cache at all, ``BAYES_CLIFF_JAX_CACHE=0``, a truly cold process)."""
     env = dict(os.environ)
     env.pop("JAX_COMPILATION_CACHE_DIR", None)
     if cache is not None:
         env["JAX_COMPILATION_CACHE_DIR"] = cache
+    else:
+        env["BAYES_CLIFF_JAX_CACHE"] = "0"
     before = resource.getrusage(resource.RUSAGE_CHILDREN)
     t0 = time.perf_counter()
     res = subprocess.run(cmd, capture_output=True, text=True, env=env)
@@ -70,9 +74,26 @@ def _process(cmd: list[str], cache: str | None) -> tuple[float, float, str]:
     return wall, cpu, res.stdout.strip().splitlines()[0]
 
 
-def _cli(map_file: Path, test_glob: str, repeat: int) -> None:
+def _subset_file(test_glob: str, person_ids, folder: Path) -> str:
+    """The raw rows (atc-1hz: no header, person id in column 1) of ``person_ids`` in one temporary CSV."""
+    import glob
+
+    import pandas as pd
+
+    keep = set(np.asarray(person_ids).tolist())
+    parts = [pd.read_csv(f, header=None) for f in sorted(glob.glob(test_glob))]
+    rows = pd.concat(parts, ignore_index=True)
+    rows = rows[rows[1].isin(keep)]
+    path = folder / "people.csv"
+    rows.to_csv(path, header=False, index=False)
+    return str(path)
+
+
+def _cli(map_file: Path, test_glob: str, repeat: int, person_ids=None) -> None:
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / "pred.parquet"
+        if person_ids is not None:
+            test_glob = _subset_file(test_glob, person_ids, Path(tmp))
         base = [sys.executable, "-m", "bayes_cliff.cli.main", "predict", "--map", str(map_file), "--data", test_glob,
                 "--format", "atc-1hz", "--out", str(out), "--preset", "atc-paper", "--min-duration", "15", "--quiet"]
         cache = str(Path(tmp) / "jax-cache")
@@ -174,7 +195,8 @@ def main(argv=None) -> int:
     print(f"default / reference cost per particle-step: {rates['reference'] / rates['default']:.1f}x {_load()}")
 
     if not args.no_cli:
-        _cli(map_file, test_glob, args.cli_repeat)
+        print(f"bayes-cliff predict processes: the same first {p} people (their rows of the _test files)")
+        _cli(map_file, test_glob, args.cli_repeat, np.asarray(tr.person_ids)[:p])
     return 0
 
 

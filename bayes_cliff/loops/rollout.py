@@ -110,7 +110,8 @@ def _lasting_candidate(rng, w, means, tril, heading, speed, z, *, beta, dt, par,
         a, b, cc = tril[c, 0, 0], tril[c, 1, 0], tril[c, 1, 1]
         z1 = wrap(heading - means[c, 0]) / a
         z2 = (speed - means[c, 1] - b * z1) / cc
-        logits[c] = math.log(w[c]) - 0.5 * (z1 * z1 + z2 * z2) - math.log(a) - math.log(cc)
+        loglik = -0.5 * (z1 * z1 + z2 * z2) - math.log(a) - math.log(cc)
+        logits[c] = math.log(w[c]) + loglik / par.get("resp_temp", 1.0)
     if par["component"] != "responsibility" or not np.isfinite(logits).any():
         logits = np.where(w > 0, np.log(np.where(w > 0, w, 1.0)), -np.inf)
     p = np.exp(logits - logits.max())
@@ -124,6 +125,7 @@ def _lasting_candidate(rng, w, means, tril, heading, speed, z, *, beta, dt, par,
     dd = (theta_s % TWO_PI) - heading
     delta = abs(math.atan2(math.sin(dd), math.cos(dd)))
     lam = math.exp(-beta * delta**2) if delta > 0 else 1.0
+    lam = 1.0 - max(1.0 - lam, 0.0) ** par.get("blend_rate", 1.0)
     h = (heading + math.atan2(lam * math.sin(dd), (1 - lam) + lam * math.cos(dd)) + turn) % TWO_PI
     sp = max(speed + par["speed_pull"] * (max(rho_s, 0.0) - speed) + accel, 0.0)
     return h, sp, zc
@@ -133,8 +135,9 @@ def rollout_loop_lasting(rng: np.random.Generator, xy0, speed0, heading0, cmap: 
                          samples: int, dt: float, beta: float, radius_sq: float, par: dict):
     """The default mode's rollout (:func:`bayes_cliff.prediction.rollout.lasting_step`) one person, step and
     particle at a time: ``par`` has the :class:`~bayes_cliff.prediction.rollout.Lasting` fields as floats
-    (``speed_pull`` and ``memory`` per step) plus ``component``, ``tries``, ``resample``. Same outputs as
-    :func:`rollout`; the same distribution, not the same draws (numpy's sampler)."""
+    (``speed_pull`` and ``memory`` per step) plus ``component``, ``tries``, ``resample`` (and optionally
+    ``keep_speed``, ``resp_temp``, ``blend_rate``). Same outputs as :func:`rollout`; the same distribution, not the
+    same draws (numpy's sampler)."""
     from bayes_cliff.prediction.rollout import PACE_MAX
 
     centres, ratio, weights, means, tril = _map_arrays(cmap)
@@ -169,7 +172,8 @@ def rollout_loop_lasting(rng: np.random.Generator, xy0, speed0, heading0, cmap: 
             if par["resample"] and stays.any():
                 for s in np.flatnonzero(alive & ~stays):  # resample from the survivors (their new states)
                     j = rng.choice(np.flatnonzero(stays))
-                    nxt[s], heading[s], speed[s], z[s] = nxt[j], heading[j], speed[j], z[j]
+                    nxt[s], heading[s], z[s] = nxt[j], heading[j], z[j]
+                    speed[s] = speed[s] if par.get("keep_speed", False) else speed[j]
             last = np.where(alive[:, None], pos, last)
             out["x"][i, :, k], out["y"][i, :, k] = last[:, 0], last[:, 1]
             out["heading"][i, :, k], out["alive"][i, :, k] = heading, alive

@@ -38,7 +38,8 @@ def cliff_attrs(cmap, s: PredictSettings, rules: Rules) -> tuple[dict, float]:
     if rules.step == "lasting":
         attrs.update(component=rules.component, resample=bool(rules.resample), speed_pull=float(s.speed_pull),
                      heading_sd=float(s.heading_sd), speed_sd=float(s.speed_sd), pace_sd=float(s.pace_sd),
-                     search_sd=float(s.search_sd), memory_s=float(s.memory_s), tries=int(s.tries))
+                     search_sd=float(s.search_sd), memory_s=float(s.memory_s), tries=int(s.tries),
+                     resp_temp=float(s.resp_temp), blend_s=float(s.blend_s), keep_speed=bool(rules.keep_speed))
     return attrs, radius_sq
 
 
@@ -51,7 +52,10 @@ def lasting_of(s: PredictSettings, rules: Rules) -> Lasting | None:
     return Lasting(speed_pull=jnp.float32(pull), heading_sd=jnp.float32(s.heading_sd),
                    speed_sd=jnp.float32(s.speed_sd), pace_sd=jnp.float32(s.pace_sd),
                    search_sd=jnp.float32(s.search_sd), memory=jnp.float32(memory),
-                   component=rules.component, tries=int(s.tries), resample=bool(rules.resample))
+                   resp_temp=jnp.float32(s.resp_temp),
+                   blend_rate=jnp.float32(float(s.dt) / float(s.blend_s) if s.blend_s > 0 else 1.0),
+                   component=rules.component, tries=int(s.tries), resample=bool(rules.resample),
+                   keep_speed=bool(rules.keep_speed))
 
 
 def predict_cliff(cmap, st: Starts, s: PredictSettings, rules: Rules, attrs: dict, *, key: jax.Array | None,

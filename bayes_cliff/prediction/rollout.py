@@ -158,8 +158,11 @@ def pick_location(rmap: RolloutMap, cand, valid, d2):
     return jnp.where(found, loc, rmap.index.n_locations), found
 
 
-def blend_heading(theta, theta_s, beta):
+def blend_heading(theta, theta_s, beta, rate=None):
     """Circular mean of θ_s (weight λ) and θ (weight 1 − λ), λ = exp(−β Δ²); returns (new θ in [0, 2π), λ).
+    ``rate`` (the default mode): λ becomes 1 − (1 − λ)^rate, the share that acts in a step of rate × the time
+    the blend was defined for (rate = Δt / ``blend_s``), so the pull toward the map per second does not grow with
+    the number of steps per second; None (the reference): the published per-step λ.
 
     Written as θ rotated by ``atan2(λ sin d, (1 − λ) + λ cos d)``, d = θ_s − θ, which is the same circular
     mean but gives exactly θ when λ = 0 (β → ∞: CVM).
@@ -168,6 +171,8 @@ def blend_heading(theta, theta_s, beta):
     delta = jnp.abs(jnp.arctan2(jnp.sin(d), jnp.cos(d)))
     d2 = delta * delta
     lam = jnp.where(d2 > 0, jnp.exp(-beta * jnp.where(d2 > 0, d2, 1.0)), 1.0)
+    if rate is not None:
+        lam = 1.0 - jnp.maximum(1.0 - lam, 0.0) ** rate
     rot = jnp.arctan2(lam * jnp.sin(d), (1.0 - lam) + lam * jnp.cos(d))
     out = wrap_positive(theta + rot)
     return jnp.where((out >= TWO_PI) | (out <= 0), 0.0, out), lam
@@ -193,12 +198,19 @@ class Lasting:
         search_sd: () [rad] extra turn of the later tries: try r (0-based) of R adds a turn of standard deviation
             search_sd · r / (R − 1) (drawn with the turn noise as one Gaussian, site ``"turn"``), so that a
             particle facing the map's edge looks around it before it gives up (try 0 is the plain draw).
+        resp_temp: () temperature of the responsibilities (≥ 1 flattens them toward the weights; 1: the
+            posterior responsibility, ∞: by weight): the log density of the particle's velocity is divided by it, so
+            that where the flow branches more particles take the other branch.
+        blend_rate: () Δt / ``blend_s``: the heading blend's λ acts as 1 − (1 − λ)^blend_rate per step
+            (:func:`blend_heading`; 1: the published per-step blend, as tuned on ATC's 1 s step).
         memory: () AR(1) coefficient per step of the particle's standardised deviation from its component (z in
             :func:`lasting_step`; start z ~ N(0, I), site ``"z0"``), in [0, 1): exp(−Δt / τ) for a memory time τ.
         tries: velocities drawn per particle and step (plate ``"try"``); the first whose next position still has a
             map location within r_s is taken (static, ≥ 1).
         resample: a particle none of whose tries stays on the map takes the state of a random particle of the same
             person that stays (site ``"ancestor"``: sequential Monte Carlo resampling from the survivors) (static).
+        keep_speed: a resampled particle takes its sibling's position, heading and deviation but keeps its own
+            speed (its pace), so that resampling does not collapse the spread of paces along the track (static).
     """
 
     speed_pull: jax.Array
@@ -207,18 +219,21 @@ class Lasting:
     pace_sd: jax.Array
     search_sd: jax.Array = 0.0
     memory: jax.Array = 0.0
+    resp_temp: jax.Array = 1.0
+    blend_rate: jax.Array = 1.0
     component: str = "responsibility"
     tries: int = 4
     resample: bool = True
+    keep_speed: bool = False
 
 
 jax.tree_util.register_dataclass(Lasting, data_fields=["speed_pull", "heading_sd", "speed_sd", "pace_sd",
-                                                                  "search_sd", "memory"],
-                                 meta_fields=["component", "tries", "resample"])
+                                                                  "search_sd", "memory", "resp_temp", "blend_rate"],
+                                 meta_fields=["component", "tries", "resample", "keep_speed"])
 
 
-def _responsibility_logits(rmap: RolloutMap, row, heading, speed):
-    """(N, K) log weight + log density of the particle's velocity (θ, ρ) under each component (θ difference
+def _responsibility_logits(rmap: RolloutMap, row, heading, speed, temp=1.0):
+    """(N, K) log weight + log density / ``temp`` of the particle's velocity (θ, ρ) under each component (θ difference
     wrapped into [−π, π)); padded components have weight 0 (−inf)."""
     k = rmap.weights.shape[-1]
     w = _rows(rmap.weights, row)
@@ -232,7 +247,7 @@ def _responsibility_logits(rmap: RolloutMap, row, heading, speed):
     z2 = (d2 - b * z1) / c
     loglik = -0.5 * (z1 * z1 + z2 * z2) - jnp.log(a) - jnp.log(c)
     logw = jnp.where(w > 0, jnp.log(jnp.where(w > 0, w, 1.0)), -jnp.inf)
-    out = logw + loglik
+    out = logw + loglik / temp
     return jnp.where(jnp.isfinite(out).any(-1, keepdims=True), out, logw)
 
 
@@ -289,7 +304,7 @@ def lasting_step(rmap: RolloutMap, par: Lasting, carry, draw, *, dt, beta, sampl
         alive_now = alive & found  # loc, found: the location of pos, from the previous step's query of the tries
         row = draw * rmap.weights.shape[1] + loc
         if par.component == "responsibility":
-            logits = _responsibility_logits(rmap, row, heading, speed)
+            logits = _responsibility_logits(rmap, row, heading, speed, par.resp_temp)
         else:
             w = _rows(rmap.weights, row)
             logits = jnp.where(w > 0, jnp.log(jnp.where(w > 0, w, 1.0)), -jnp.inf)
@@ -304,7 +319,7 @@ def lasting_step(rmap: RolloutMap, par: Lasting, carry, draw, *, dt, beta, sampl
             accel = numpyro.sample("accel", dist.Normal(0.0, 1.0)) * par.speed_sd * jnp.sqrt(dt)
         cand_z = par.memory * z + jnp.sqrt(1.0 - par.memory**2) * eps  # (R, N, 2)
         v = mean + jnp.einsum("...ij,...j->...i", tril, cand_z)
-        blended, _ = blend_heading(heading, wrap_positive(v[..., 0]), beta)
+        blended, _ = blend_heading(heading, wrap_positive(v[..., 0]), beta, par.blend_rate)
         cand_heading = wrap_positive(blended + turn)
         cand_heading = jnp.where((cand_heading >= TWO_PI) | (cand_heading <= 0), 0.0, cand_heading)
         cand_speed = jnp.maximum(speed + par.speed_pull * (jnp.maximum(v[..., 1], 0.0) - speed) + accel, 0.0)
@@ -328,7 +343,8 @@ def lasting_step(rmap: RolloutMap, par: Lasting, carry, draw, *, dt, beta, sampl
             take = alive_now & ~stays & has
             nxt = jnp.where(take[:, None], nxt[anc], nxt)
             new_heading = jnp.where(take, new_heading[anc], new_heading)
-            new_speed = jnp.where(take, new_speed[anc], new_speed)
+            if not par.keep_speed:
+                new_speed = jnp.where(take, new_speed[anc], new_speed)
             new_z = jnp.where(take[:, None], new_z[anc], new_z)
             new_loc = jnp.where(take, new_loc[anc], new_loc)
             stays = stays | take

@@ -34,7 +34,7 @@ class Rules:
     mode's step, :func:`bayes_cliff.prediction.rollout.lasting_step`: ``tries`` draws per step kept on the map, the
     speed pulled toward the map's, a turn noise); ``component``: ``"weight"`` or ``"responsibility"`` (given the
     particle's current velocity); ``resample``: particles that would leave the map take a surviving sibling's state
-    (sequential Monte Carlo)."""
+    (sequential Monte Carlo); ``keep_speed``: a resampled particle keeps its own speed (pace)."""
 
     squared_radius: bool
     select: str
@@ -44,11 +44,13 @@ class Rules:
     step: str = "reference"
     component: str = "weight"
     resample: bool = False
+    keep_speed: bool = False
 
 
 MODES = {
     "default": Rules(squared_radius=False, select="ratio", speed_rule="pull", per_person_horizon=False,
-                     round_errors=False, step="lasting", component="responsibility", resample=True),
+                     round_errors=False, step="lasting", component="responsibility", resample=True,
+                     keep_speed=True),
     "reference": Rules(squared_radius=True, select="ratio", speed_rule="observed", per_person_horizon=True,
                        round_errors=True),
 }
@@ -63,7 +65,10 @@ class PredictSettings:
     Only the default mode's step reads ``speed_pull`` (share of the way toward the map's speed per second, in
     [0, 1]; per step 1 − (1 − speed_pull)^Δt), ``heading_sd`` [rad/√s] (turn noise), ``speed_sd`` [m/s/√s]
     (speed noise), ``pace_sd`` (spread of a particle's speed factor), ``search_sd`` [rad] (extra turn of the
-    later tries), ``memory_s`` [s] (memory time of a particle's deviation from its component; 0: none) and
+    later tries), ``memory_s`` [s] (memory time of a particle's deviation from its component; 0: none), ``resp_temp``
+    (temperature of the component responsibilities, ≥ 1; 1: the posterior responsibility), ``blend_s`` [s] (the
+    time the heading blend's λ = exp(−β Δ²) is defined for: a step of Δt blends 1 − (1 − λ)^(Δt / blend_s); 0: per
+    step, as the reference) and
     ``tries`` (draws per particle and step kept on the map); the defaults are the values picked on the ATC
     validation split (docs/prediction-modes.md).
     ``reference`` ignores them."""
@@ -80,11 +85,13 @@ class PredictSettings:
     standing_distance: float = 1.0
     standing_window: int = 10
     speed_pull: float = 0.02
-    heading_sd: float = 0.1
+    heading_sd: float = 0.05
     speed_sd: float = 0.05
-    pace_sd: float = 0.1
+    pace_sd: float = 0.125
     search_sd: float = 0.7
     memory_s: float = 0.0
+    resp_temp: float = 1.0
+    blend_s: float = 1.0
     tries: int = 8
 
 
@@ -252,6 +259,10 @@ def check_settings(s: PredictSettings) -> None:
         raise SettingsError(f"predict: search_sd must be a finite number >= 0 [rad], got {s.search_sd}")
     if not (isinstance(s.memory_s, int | float) and math.isfinite(s.memory_s) and s.memory_s >= 0):
         raise SettingsError(f"predict: memory_s must be a finite number >= 0 [s], got {s.memory_s}")
+    if not (isinstance(s.resp_temp, int | float) and math.isfinite(s.resp_temp) and s.resp_temp >= 1):
+        raise SettingsError(f"predict: resp_temp must be a finite number >= 1, got {s.resp_temp}")
+    if not (isinstance(s.blend_s, int | float) and math.isfinite(s.blend_s) and s.blend_s >= 0):
+        raise SettingsError(f"predict: blend_s must be a finite number >= 0 [s], got {s.blend_s}")
     if not (isinstance(s.tries, numbers.Integral) and 1 <= s.tries <= 64):
         raise SettingsError(f"predict: tries must be an integer in 1..64, got {s.tries}")
     if not (isinstance(s.standing_window, numbers.Integral) and s.standing_window >= 1 and s.standing_distance >= 0):

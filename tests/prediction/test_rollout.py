@@ -304,8 +304,9 @@ def _loop_par(**kw):
 def _run_lasting(cmap, xy0, key, par):
     from bayes_cliff.prediction.rollout import Lasting
 
-    fl = {k: jnp.float32(v) for k, v in par.items() if k not in ("component", "tries", "resample")}
-    lasting = Lasting(**fl, component=par["component"], tries=par["tries"], resample=par["resample"])
+    static = ("component", "tries", "resample", "keep_speed")
+    fl = {k: jnp.float32(v) for k, v in par.items() if k not in static}
+    lasting = Lasting(**fl, **{k: par[k] for k in static if k in par})
     xy0 = np.asarray(xy0, np.float32)
     out = rollout(jax.random.key(key), xy0, np.ones(P, np.float32), np.zeros(P, np.float32), prepare_map(cmap, 1.0),
                   n_steps=T, samples=S, dt=1.0, beta=1.0, lasting=lasting)
@@ -328,11 +329,13 @@ def test_default_step_loop_twin_exact_without_noise(field):
     assert lp["alive"].all() and np.isclose(lp["x"][0, :, -1], 10.0).all()  # 5, 6, ..., 10, then waits
 
 
-def test_default_step_loop_twin_same_statistics_with_noise(field):
+@pytest.mark.parametrize("extra", [{}, dict(keep_speed=True, resp_temp=2.0, blend_rate=0.4)])
+def test_default_step_loop_twin_same_statistics_with_noise(field, extra):
     # noise on, near the field's edge: tries, the search turn and resampling all act; compare final positions
+    # (second case: resampled particles keep their own speed, flattened responsibilities, a per-second blend)
     from bayes_cliff.loops.rollout import rollout_loop_lasting
 
-    par = _loop_par(heading_sd=0.4, speed_sd=0.2, pace_sd=0.2, search_sd=0.8, speed_pull=0.1)
+    par = _loop_par(heading_sd=0.4, speed_sd=0.2, pace_sd=0.2, search_sd=0.8, speed_pull=0.1, **extra)
     n = 40
     jx = [_run_lasting(field, [[6.0, 0.0]] * P, i, par) for i in range(n)]
     lp = rollout_loop_lasting(np.random.default_rng(1), [[6.0, 0.0]] * (n * P), [1.0] * (n * P), [0.0] * (n * P),
@@ -372,3 +375,47 @@ def test_inverse_cdf_categorical_has_the_categorical_distribution_and_skips_zero
         assert freq[probs == 0].sum() == 0
         np.testing.assert_array_less(np.abs(freq - probs), 4 * np.sqrt(probs * (1 - probs) / n) + 1e-12)
     np.testing.assert_allclose(np.asarray(d.log_prob(jnp.array([2, 1]))), np.log([0.5, 0.5]), rtol=1e-6)
+
+
+def test_blend_rate_scales_the_blend_per_second_by_hand():
+    # theta 0, theta_s pi/2, beta 1: lambda = exp(-(pi/2)^2) = 0.0848050; with rate 0.4 (a 0.4 s step of a blend
+    # defined per second) lambda' = 1 - (1 - lambda)^0.4 = 0.0348263 and the heading atan2(l', 1 - l') = 0.0360673;
+    # theta_s = 1 rad: lambda = 0.3678794, lambda' = 0.1676232, heading 0.1516528; rate 1 is the plain blend
+    from bayes_cliff.prediction.rollout import blend_heading
+
+    th = jnp.zeros(2)
+    ts = jnp.array([np.pi / 2, 1.0], jnp.float32)
+    h, lam = blend_heading(th, ts, 1.0, jnp.float32(0.4))
+    np.testing.assert_allclose(np.asarray(lam), [0.0348263, 0.1676232], atol=1e-6)
+    np.testing.assert_allclose(np.asarray(h), [0.0360673, 0.1516528], atol=1e-6)
+    np.testing.assert_allclose(np.asarray(blend_heading(th, ts, 1.0, jnp.float32(1.0))[0]),
+                               np.asarray(blend_heading(th, ts, 1.0)[0]), atol=1e-6)
+
+
+def test_blend_rate_is_dt_over_blend_s_and_reference_ignores_it():
+    from bayes_cliff.prediction.cliff import lasting_of
+    from bayes_cliff.prediction.settings import MODES, resolve_settings
+
+    assert float(lasting_of(resolve_settings("thor"), MODES["default"]).blend_rate) == pytest.approx(0.4)
+    assert float(lasting_of(resolve_settings("atc-paper"), MODES["default"]).blend_rate) == pytest.approx(1.0)
+    assert float(lasting_of(resolve_settings("thor", blend_s=0.0), MODES["default"]).blend_rate) == 1.0
+    assert lasting_of(resolve_settings("thor"), MODES["reference"]) is None
+
+
+@pytest.mark.parametrize("keep", [True, False])
+def test_a_resampled_particle_keeps_its_own_speed_by_hand(field, keep):
+    # two siblings heading +x without noise: particle 0 at the field's edge (x = 10) at 2 m/s has no step on the
+    # map (x = 12), particle 1 at the origin at 1 m/s steps to x = 1; particle 0 takes particle 1's new position
+    # and heading, and with keep_speed its own 2 m/s (else the sibling's 1 m/s)
+    from bayes_cliff.prediction.rollout import lasting_step
+
+    rmap = prepare_map(field, 1.0)
+    pos = jnp.array([[10.0, 0.0], [0.0, 0.0]], jnp.float32)
+    loc, found = select_location(rmap, pos)
+    carry = (pos, pos, jnp.zeros(2), jnp.array([2.0, 1.0]), jnp.ones(2, bool), jnp.zeros((2, 2)), loc, found)
+    par = _lasting(keep_speed=keep)
+    step = lambda c: lasting_step(rmap, par, c, jnp.zeros(2, jnp.int32), dt=1.0, beta=1.0, samples=2)  # noqa: E731
+    (nxt, _, heading, speed, alive, *_), _ = jax.jit(handlers.seed(step, 0))(carry)  # traced, as in a rollout
+    np.testing.assert_allclose(np.asarray(nxt), [[1.0, 0.0], [1.0, 0.0]], atol=1e-5)
+    np.testing.assert_allclose(np.asarray(speed), [2.0 if keep else 1.0, 1.0], atol=1e-5)
+    assert np.asarray(alive).all()

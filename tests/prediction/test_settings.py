@@ -70,7 +70,8 @@ def test_rollout_table_has_every_setting_plus_preset_and_mode():
     assert all(v is None for v in dataclasses.asdict(ps.RolloutTable()).values())
 
 
-@pytest.mark.parametrize("name", ["speed_pull", "heading_sd", "speed_sd", "pace_sd", "search_sd", "memory_s"])
+@pytest.mark.parametrize("name", ["speed_pull", "heading_sd", "speed_sd", "pace_sd", "search_sd", "memory_s",
+                                  "resp_temp", "blend_s"])
 def test_nan_or_negative_step_parameters_are_refused(name):
     from bayes_cliff.errors import SettingsError
     from bayes_cliff.prediction.settings import resolve_settings
@@ -78,3 +79,15 @@ def test_nan_or_negative_step_parameters_are_refused(name):
     for bad in (float("nan"), -0.1):
         with pytest.raises(SettingsError, match=name):
             resolve_settings("atc-paper", **{name: bad})
+
+
+@pytest.mark.parametrize("name", ["heading_sd", "pace_sd", "blend_s", "resp_temp"])
+def test_nan_step_parameter_in_a_model_file_is_refused_by_name(name, tmp_path):
+    # learned / tuned parameters come from a model TOML: a NaN there is a clear error naming it, never a NaN rollout
+    from bayes_cliff.errors import SettingsError
+    from bayes_cliff.prediction.settings import resolve_settings
+
+    path = tmp_path / "bad.toml"
+    path.write_text(f'name = "bad"\n[rollout]\npreset = "atc-paper"\n{name} = nan\n')
+    with pytest.raises(SettingsError, match=name):
+        resolve_settings(config=str(path))
