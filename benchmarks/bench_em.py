@@ -1,11 +1,14 @@
 """EM speed and memory: the vectorised :func:`bayes_cliff.maps.em.fit_em` against the per-cell NumPy reference loop
-:func:`bayes_cliff.loops.em.fit_em_loop` (same math, same initialisation), on the full ATC training map.
+:func:`bayes_cliff.loops.em.fit_em_loop` (same math, same initialisation), on the full ATC training map; then the
+default fit (``bayes_cliff.fit`` as ``bayes-cliff fit`` runs it: K_max = 5 slots, BIC per cell, refit,
+:func:`bayes_cliff.maps.select.fit_selected`) against :func:`selected_loop`, the same steps as plain per-cell loops.
 
     python benchmarks/bench_em.py                 # ATC train files, 1 m grid, the whole loop (a few minutes)
-    python benchmarks/bench_em.py --loop-cells 200  # the loop on 200 random cells only, EM on the same cells too
+    python benchmarks/bench_em.py --loop-cells 200  # the loops on 200 random cells only, EM on the same cells too
 
-Targets: EM on the full map under 30 s wall including compilation (2-core machine), >= 20x faster than the loop.
-The persistent compilation cache is switched off so that the first call pays the full compilation. Not a test.
+Targets: the default fit of the full map under 30 s wall including compilation (2-core machine); EM >= 20x faster
+than the loop. The persistent compilation cache is switched off so that the first call pays the full compilation.
+Not a test.
 """
 
 from __future__ import annotations
@@ -30,6 +33,82 @@ class _Timer:
     def __exit__(self, *exc):
         self.wall = time.perf_counter() - self.wall
         self.cpu = time.process_time() - self.cpu
+
+
+def selected_loop(cells, priors, key, *, first_iter: int = 40, first_windings: int = 1, refit_iter: int = 100,
+                  windings: int = 2, tol: float = 1e-5):
+    """:func:`~bayes_cliff.maps.select.fit_selected` as plain per-cell NumPy loops (float64): the first EM, the
+    nested likelihoods of the merge path and the refit run cell by cell (the k-means++ start and the merges are
+    the shared vectorised code). Returns the per-cell chosen K (C,)."""
+    import numpy as np
+
+    from bayes_cliff.loops.em import _np_e_step, _np_em_cell
+    from bayes_cliff.maps.cells import numpy_rng
+    from bayes_cliff.maps.em import EMParams, init_subsample, kmeans_init
+    from bayes_cliff.maps.select import _at_level, choose_components, merge_path
+
+    rng = numpy_rng(key)
+    st, par = kmeans_init(*init_subsample(cells, 256, rng), rng, priors, 10)
+    f64 = lambda a: np.asarray(a, np.float64)  # noqa: E731
+    c, k = np.asarray(par.weights).shape
+    first = EMParams(np.zeros((c, k)), np.zeros((c, k, 2)), np.zeros((c, k, 2, 2)), np.zeros((c, k), bool))
+    for i in range(c):
+        (w, mu, cov, alive), *_ = _np_em_cell(f64(cells.cell(i)), (f64(st.n[i]), f64(st.s1[i]), f64(st.s2[i])),
+                                              (f64(par.weights[i]), f64(par.means[i]), f64(par.covs[i]),
+                                               np.asarray(par.alive[i])), priors, first_iter, tol, first_windings)
+        first.weights[i], first.means[i], first.covs[i], first.alive[i] = w, mu, cov, alive
+    path = merge_path(first)
+    n_live = first.alive.sum(1)
+    ll = np.full((c, k), -np.inf)
+    for m, p in enumerate(path):
+        for i in np.flatnonzero(n_live - m >= 1):
+            ll[i, n_live[i] - m - 1] = _np_e_step(f64(cells.cell(i)), *(f64(a[i]) for a in p[:3]),
+                                                  np.asarray(p.alive[i]), windings)[3]
+    kk = choose_components(ll, cells.counts)
+    start = _at_level(path, kk)
+    for i in range(c):
+        x, p0 = f64(cells.cell(i)), (f64(start.weights[i]), f64(start.means[i]), f64(start.covs[i]),
+                                     np.asarray(start.alive[i]))
+        n, s1, s2, _ = _np_e_step(x, *p0, windings)
+        _np_em_cell(x, (n, s1, s2), p0, priors, refit_iter, tol, windings)
+    return kk
+
+
+def _bench_default(tr, cells, key, sub):
+    """Time the default fit (``bayes_cliff.fit``) on the full map and ``fit_selected`` against its loop on ``sub``."""
+    import dataclasses
+
+    import numpy as np
+
+    import bayes_cliff as bc
+    from bayes_cliff.maps.fit import settings
+    from bayes_cliff.maps.select import fit_selected
+
+    with _Timer() as d_first:
+        dmap = bc.fit(tr, key=key, progress=False)
+    with _Timer() as d_warm:
+        bc.fit(tr, key=key, progress=False)
+    load = os.getloadavg()[0]
+    print(f"default fit (bayes_cliff.fit: BIC, K_max 5; {cells.n_cells:,} cells, {cells.counts.sum():,} "
+          f"memberships): {dmap.n_active_components():,} components; first call {d_first.wall:.2f} s wall "
+          f"({d_first.cpu:.2f} s CPU), second {d_warm.wall:.2f} s wall ({d_warm.cpu:.2f} s CPU); load {load:.1f}")
+    pri = dataclasses.replace(settings(None).priors, n_components=5)
+    em_key = jax_split(key)
+    with _Timer() as s_warm:
+        _, inf = fit_selected(sub, pri, em_key, progress=False, return_info=True)
+    with _Timer() as s_loop:
+        k_loop = selected_loop(sub, pri, em_key)
+    print(f"selected fit on {sub.n_cells:,} cells ({sub.counts.sum():,} memberships): vectorised {s_warm.wall:.2f} s "
+          f"wall (compiled), plain loop {s_loop.wall:.2f} s wall: {s_loop.wall / s_warm.wall:.1f}x; same K in "
+          f"{np.mean(k_loop == inf['k']):.0%} of cells; load {os.getloadavg()[0]:.1f}")
+    print(f"targets: default fit < 30 s incl. compilation: {'yes' if d_first.wall < 30 else 'NO'} "
+          f"({d_first.wall:.1f} s at load {load:.1f})")
+
+
+def jax_split(key):
+    import jax
+
+    return jax.random.split(key)[0]  # bayes_cliff.fit's EM key
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -126,6 +205,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"targets: full-map EM < 30 s incl. compilation: {'yes' if ok_time else 'NO'} ({t_first.wall:.1f} s); "
           f">= 20x the loop: {'yes' if ok_ratio else 'NO'} ({t_loop.wall / first.wall:.1f}x incl. compilation, "
           f"{t_loop.wall / warm.wall:.1f}x compiled)")
+    _bench_default(tr, cells, key, sub)
     return 0
 
 

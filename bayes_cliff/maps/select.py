@@ -24,7 +24,7 @@ import jax
 import numpy as np
 
 from bayes_cliff.errors import SettingsError
-from bayes_cliff.maps.cells import RaggedCells, _ranges, as_ragged, pack_rows, row_buckets
+from bayes_cliff.maps.cells import RaggedCells, _ranges, as_ragged, numpy_rng, pack_rows, row_buckets
 from bayes_cliff.maps.em import (
     EMParams,
     SuffStats,
@@ -72,6 +72,20 @@ def cell_stats(cells: RaggedCells, params: EMParams, *, windings: int = 2, row_l
         for name, arr in zip(SuffStats._fields, st, strict=True):
             getattr(out, name)[idx] = np.asarray(arr)[:n]
     return out
+
+
+def subsample_cells(cells: RaggedCells, cap: int, rng: np.random.Generator) -> RaggedCells:
+    """Each cell with more than ``cap`` observations cut to ``cap`` of them drawn without replacement (order kept;
+    vectorised); smaller cells and ``cap`` <= 0 unchanged."""
+    counts = np.asarray(cells.counts, np.int64)
+    if cap <= 0 or counts.max(initial=0) <= cap:
+        return cells
+    cell = np.repeat(np.arange(len(counts)), counts)
+    order = np.lexsort((rng.random(len(cell)), cell))  # a random order within each cell, cells contiguous
+    pos = np.arange(len(cell)) - np.repeat(cells.offsets[:-1], counts)
+    keep = np.sort(order[pos < cap])
+    new = np.minimum(counts, cap)
+    return cells._replace(values=cells.values[keep], offsets=np.r_[0, np.cumsum(new)].astype(np.int64), counts=new)
 
 
 def _merge_once(params: EMParams) -> EMParams:
@@ -153,14 +167,18 @@ def choose_components(loglik: np.ndarray, counts, criterion: str = "bic") -> np.
 
 
 def fit_selected(cells, priors: Priors | None = None, key: jax.Array | None = None, *, criterion: str = "bic",
-                 refit_iter: int = 100, first_iter: int = 60, max_iter: int = 200, tol: float = 1e-5,
+                 refit_iter: int = 100, first_iter: int = 40, max_iter: int = 200, tol: float = 1e-5,
                  windings: int = 2, row_length: int = 64, bucket_slots: int = 2**15, init_size: int = 256,
                  lloyd_iters: int = 10, round_steps: int = 20, min_bucket_rows: int = 128, progress: bool = True,
-                 return_info: bool = False):
+                 return_info: bool = False, first_cap: int = 0, first_windings: int | None = 1):
     """EM with ``priors.n_components`` slots, then per cell the number of components by BIC (module docstring),
     then EM from the kept components (at most ``refit_iter`` more iterations). The first fit stops after
-    ``first_iter`` iterations (at most ``max_iter``): the choice needs only its rough likelihoods, and the refit
-    converges the kept components (held-out ATC validation: −0.0002 nats/obs for 16 % less CPU than 200). Same
+    ``first_iter`` iterations (at most ``max_iter``) with ``first_windings`` windings (default 1; None: ``windings``;
+    W = 1 has relative error < 2e-5 for σθ|ρ <= 2 rad) on at most ``first_cap`` observations per cell (0: all):
+    the choice needs only rough fits; its nested likelihoods use all data and ``windings``, and the refit converges
+    the kept components (held-out ATC validation, docs/bayesian-maps.md: 40 iterations lose 0.0003 nats/obs
+    against 60, the same map at W = 1 or 2; W = 1 saves ~2 s CPU per full ATC fit and costs one more compiled
+    loop, 2.6 s once per compilation cache; a cap of 2048 loses 0.0005 more, so it is off). Same
     options as :func:`bayes_cliff.maps.em.fit_em`; returns a :class:`~bayes_cliff.maps.cliffmap.CliffMap` (and, with
     ``return_info``, a dict: ``k`` (C,) chosen components, ``loglik`` (C, K) nested log-likelihoods, ``info`` the
     refit's :class:`~bayes_cliff.maps.em.EMInfo`)."""
@@ -172,7 +190,9 @@ def fit_selected(cells, priors: Priors | None = None, key: jax.Array | None = No
         return empty_fit(cells, priors, max_iter, return_info, "EM")
     opts = dict(tol=tol, windings=windings, row_length=row_length, bucket_slots=bucket_slots, init_size=init_size,
                 lloyd_iters=lloyd_iters, round_steps=round_steps, progress=progress, min_bucket_rows=min_bucket_rows)
-    params, _ = _run_buckets(cells, priors, key, max_iter=min(max_iter, first_iter), **opts)
+    first = subsample_cells(cells, first_cap, numpy_rng(jax.random.fold_in(key, 1)))
+    first_opts = dict(opts, windings=windings if first_windings is None else first_windings)
+    params, _ = _run_buckets(first, priors, key, max_iter=min(max_iter, first_iter), **first_opts)
     stat_opts = dict(windings=windings, row_length=row_length, bucket_slots=bucket_slots,
                      min_bucket_rows=min_bucket_rows)
     path = merge_path(params)

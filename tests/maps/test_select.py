@@ -8,7 +8,7 @@ import pytest
 
 from bayes_cliff.maps.cells import RaggedCells
 from bayes_cliff.maps.priors import Priors
-from bayes_cliff.maps.select import choose_components, fit_selected
+from bayes_cliff.maps.select import choose_components, fit_selected, subsample_cells
 
 TWO_PI = 2 * np.pi
 
@@ -61,3 +61,28 @@ def test_choose_components_by_hand():
     # 100 observations: BIC_j = -2 ll_j + (6j - 1) log 100; a second component must gain > 3 log 100 = 13.8 nats
     ll = np.array([[-100.0, -90.0, -89.0], [-100.0, -80.0, -np.inf], [np.nan, np.nan, np.nan]])
     assert list(choose_components(ll, [100, 100, 100])) == [1, 2, 1]
+
+
+def test_subsample_cells_caps_each_cell_without_replacement():
+    rng = np.random.default_rng(1)
+    groups = [np.stack([np.arange(n) * 1e-3, np.full(n, 1.0 + i)], -1) for i, n in enumerate((5, 30, 12))]
+    cells = _cells(groups)
+    sub = subsample_cells(cells, 10, rng)
+    assert list(sub.counts) == [5, 10, 10] and list(sub.offsets) == [0, 5, 15, 25]
+    for i in range(3):
+        got, full = sub.cell(i), cells.cell(i)
+        assert np.all(got[:, 1] == 1.0 + i)  # each cell keeps its own observations
+        assert len(np.unique(got[:, 0])) == len(got)  # without replacement
+        assert np.isin(got[:, 0], full[:, 0]).all()
+    assert subsample_cells(cells, 0, rng) is cells and subsample_cells(cells, 30, rng) is cells
+
+
+def test_first_pass_options_keep_the_choice():
+    # the cheap first pass (W = 1, a cap per cell) must choose the same K on well-separated flows as W = 2
+    rng = np.random.default_rng(0)
+    groups = [_flow(rng, 600, 0.05, 1.2),
+              np.concatenate([_flow(rng, 300, 1.0, 1.2), _flow(rng, 300, 4.2, 0.9)])]
+    cells = _cells(groups)
+    ks = [fit_selected(cells, Priors(n_components=4), jax.random.key(0), progress=False, return_info=True,
+                       **kw)[1]["k"] for kw in ({"first_windings": 2}, {"first_windings": 1, "first_cap": 256})]
+    assert list(ks[0]) == list(ks[1]) == [1, 2]
