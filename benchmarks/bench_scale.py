@@ -9,7 +9,9 @@ Synthetic days (:func:`write_days`): the 15 files of 24 Oct (train + test, 426,1
 day, person ids shifted by day·10⁷, times by day·86,400 s, positions jittered by N(0, 5 cm) (seeded), in a
 temporary folder (never the repository). Each fit runs in its own process (``run-one``), which reports its wall
 time and peak RSS (``getrusage``; Dask: the client process and the largest worker). Numbers go to
-``benchmarks/results/scale*.csv``. Not a test.
+``benchmarks/results/scale*.csv``. ``update`` times in-process calls in one process (reading excluded; the
+refit's shapes are compiled by the start fit, an update's first call of an hour may compile; JAX's persistent
+cache is used when ``JAX_COMPILATION_CACHE_DIR`` is set); ``--decays 0.8 --tag X`` for one decay. Not a test.
 """
 
 from __future__ import annotations
@@ -133,7 +135,7 @@ def cmd_scale(args) -> int:
             print(f"{mode:7s} {n:3d} days {n_rows:>11,} rows: {r['wall_s']:7.1f} s, peak {r['peak_mb']:7.0f} MB, "
                   f"{r['cells']} cells, {r['components']} components (load {r['load']})", flush=True)
     RESULTS.mkdir(exist_ok=True)
-    pd.DataFrame(rows).to_csv(RESULTS / "scale.csv", index=False)
+    pd.DataFrame(rows).to_csv(RESULTS / f"scale{args.tag}.csv", index=False)
     return 0
 
 
@@ -212,6 +214,7 @@ def cmd_update(args) -> int:
     rows.append({"after": "9-11", "test_hour": 12, "method": "fit", "decay": None, "loglik": sc["loglik_mean"],
                  "n_obs": sc["n_obs"], "wall_s": time.perf_counter() - t0, "load": _load()})
     online = {d: start for d in args.decays}
+    opts = {k: v for k, v in (("birth_iter", args.birth_iter), ("birth_max_iter", args.birth_max_iter)) if v}
     for h in (13, 14, 15, 16):
         hist.append(h)
         th = h + 1 if h < 16 else 16
@@ -225,7 +228,7 @@ def cmd_update(args) -> int:
                      "load": _load()})
         for d in args.decays:
             t0 = time.perf_counter()
-            online[d] = update(online[d], train[h], decay=d, key=jax.random.fold_in(key, h))
+            online[d] = update(online[d], train[h], decay=d, key=jax.random.fold_in(key, h), **opts)
             t_up = time.perf_counter() - t0
             s = score(online[d].map, test[th])
             rows.append({"after": f"+{h}", "test_hour": th, "method": "update", "decay": d, "loglik": s["loglik_mean"],
@@ -242,7 +245,7 @@ def cmd_update(args) -> int:
         print(f"hour 9 -> test 10: {name}: {s['loglik_mean']:.4f} nats/obs over {s['n_obs']} obs "
               f"(covered {s['covered_share']:.3f})")
     RESULTS.mkdir(exist_ok=True)
-    pd.DataFrame(rows).to_csv(RESULTS / "scale_update.csv", index=False)
+    pd.DataFrame(rows).to_csv(RESULTS / f"scale_update{args.tag}.csv", index=False)
     return 0
 
 
@@ -259,6 +262,11 @@ def cmd_plot(args) -> int:
         g = g.sort_values("rows")
         a1.plot(g["rows"] / 1e6, g["wall_s"], "o-", label=mode)
         a2.plot(g["rows"] / 1e6, g["peak_mb"] / 1024, "o-", label=mode)
+    extra = sorted(RESULTS.glob("scale_stream_*d.csv"))  # later streamed runs (bench_scale.py scale --tag _stream_Nd)
+    if extra:
+        g = pd.concat([pd.read_csv(f) for f in extra]).sort_values("rows")
+        a1.plot(g["rows"] / 1e6, g["wall_s"], "^--", color="C5", label="stream (later code)")
+        a2.plot(g["rows"] / 1e6, g["peak_mb"] / 1024, "^--", color="C5", label="stream (later code)")
     seen = set()
     for dask in sorted(RESULTS.glob("scale_dask_*d.csv")):
         d = pd.read_csv(dask)
@@ -289,12 +297,16 @@ def main(argv: list[str] | None = None) -> int:
     s.add_argument("--modes", nargs="+", default=["memory", "stream"])
     s.add_argument("--memory-max-days", type=int, default=10)
     s.add_argument("--folder", default=default_folder)
+    s.add_argument("--tag", default="", help="suffix of the CSV name (scale{tag}.csv)")
     d = sub.add_parser("dask")
     d.add_argument("--days", type=int, default=10)
     d.add_argument("--repeats", type=int, default=2)
     d.add_argument("--folder", default=default_folder)
     u = sub.add_parser("update")
     u.add_argument("--decays", type=float, nargs="+", default=[1.0, 0.8, 0.5])
+    u.add_argument("--birth-iter", type=int, help="update(..., birth_iter=) (default: update's)")
+    u.add_argument("--birth-max-iter", type=int, help="update(..., birth_max_iter=) (default: update's)")
+    u.add_argument("--tag", default="", help="suffix of the CSV name (scale_update{tag}.csv)")
     sub.add_parser("plot")
     args = ap.parse_args(argv)
     return {"scale": cmd_scale, "dask": cmd_dask, "update": cmd_update, "plot": cmd_plot}[args.cmd](args)

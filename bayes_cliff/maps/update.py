@@ -10,15 +10,17 @@ seen, centred on its means) and a new batch of trajectories:
   current mixture, re-centres the old statistics on the current means (their responsibilities and windings stay
   those of the mixture that made them), adds the two and runs the ECM M-step of :func:`~.em.m_step` (same
   priors). The objective, old part Σ_k n_k (log w_k − log 2π − ½ log|Σ_k|) − ½ tr(Σ_k⁻¹ S_k) + new
-  log-likelihood + log prior, never decreases; cells stop as in :func:`~.em.fit_em` (relative change ``tol``);
+  log-likelihood + log prior, never decreases; cells stop as in :func:`~.em.fit_em` (relative change ``tol``),
+  each on its own: after every round of iterations only the cells still changing go on, as a smaller group
+  (:func:`update_visited`);
 * **new cells** (at least ``min_count`` moving samples in the batch, not in the map) are fitted from scratch by
   :func:`~.em.fit_em` (k-means++ seeded by ``key``);
 * **untouched cells** keep their mixtures (their statistics decay with the rest).
 
 **Births** (``births=True``, the default): the BIC choice of :mod:`~.select` leaves cells seen little with one
 component, and stepwise EM alone never adds one. So the visited cells are also fitted on the new samples alone
-(:func:`~.stream.fit_cells`, the ``[fit]`` selection), their heaviest components fill the cell's dead slots (up to
-K_max), stepwise EM runs from that start too, and per cell the result with the smaller BIC
+(:func:`fit_births`: a short fit with the ``[fit]`` selection), their heaviest components fill the cell's dead
+slots (up to K_max), stepwise EM runs from that start too, and per cell the result with the smaller BIC
 (−2·log-likelihood + (6K − 1) log N, old data by their decayed statistics) is kept (:func:`update_with_births`).
 Cells with fewer than ``min_count`` moving samples in one batch that are not in the map are left
 out (as in a fit of that batch alone).
@@ -29,6 +31,7 @@ from __future__ import annotations
 import dataclasses
 import warnings
 from functools import partial
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -43,7 +46,6 @@ from bayes_cliff.maps.em import EMParams, PriorArrays, SuffStats, log_prior, m_s
 from bayes_cliff.maps.mapstats import MapStats, OnlineMap
 from bayes_cliff.maps.stream import (
     _next_pow2,
-    cell_stats,
     centres_of,
     concat_online,
     encode,
@@ -80,16 +82,18 @@ def old_part(n, s2c, params: EMParams):
 
 
 @partial(jax.jit, static_argnames=("windings",))
-def _stepwise(values, mask, row_cell, params0: EMParams, n0, s1_0, s2_0, count, prior: PriorArrays, tol, max_iter,
-              *, windings: int):
-    """EM on the new rows with the old statistics fixed; returns (params, iterations per cell, converged, the
-    final log-likelihood part of the objective per cell: new log-likelihood + old part, no prior)."""
+def _stepwise(values, mask, row_cell, params0: EMParams, ref_means, n0, s1_0, s2_0, count, prior: PriorArrays, obj0,
+              iter0, tol, max_iter, *, windings: int):
+    """EM on the new rows with the old statistics (centred on ``ref_means``) fixed, from ``params0`` (previous
+    objective ``obj0``, −inf at the start; ``iter0`` iterations done so far, per cell). Returns (params,
+    iterations per cell, converged, objective per cell, the final log-likelihood part of the objective per cell:
+    new log-likelihood + old part, no prior; and the new rows' E-step (n, s1, s2) under the final params)."""
     c = params0.weights.shape[0]
     n_eff = jnp.maximum(count, 1.0)
 
     def objective(params):
         st = sufficient_stats(values, mask, row_cell, params, c, windings)
-        s1o, s2o = recentre(n0, s1_0, s2_0, params0.means, params.means)
+        s1o, s2o = recentre(n0, s1_0, s2_0, ref_means, params.means)
         obj = st.loglik + old_part(n0, s2o, params) + log_prior(params, prior)
         total = SuffStats(n=n0 + st.n, s1=s1o + st.s1, s2=s2o + st.s2, loglik=st.loglik, count=count)
         return obj, total
@@ -100,7 +104,7 @@ def _stepwise(values, mask, row_cell, params0: EMParams, n0, s1_0, s2_0, count, 
     def body(s):
         it, params, obj, conv, n_iter = s
         new_obj, total = objective(params)
-        done = (it > 0) & (jnp.abs(new_obj - obj) <= tol * jnp.maximum(jnp.abs(new_obj), n_eff))
+        done = (n_iter > 0) & (jnp.abs(new_obj - obj) <= tol * jnp.maximum(jnp.abs(new_obj), n_eff))
         conv = conv | done
         stepped = m_step(total, params, prior)
         keep = conv[:, None]
@@ -112,12 +116,12 @@ def _stepwise(values, mask, row_cell, params0: EMParams, n0, s1_0, s2_0, count, 
         )
         return it + 1, params, jnp.where(conv, obj, new_obj), conv, n_iter + (~conv).astype(jnp.int32)
 
-    init = (jnp.int32(0), params0, jnp.full(c, -jnp.inf), count <= 0, jnp.zeros(c, jnp.int32))
+    init = (jnp.max(iter0), params0, obj0, count <= 0, iter0)  # iterations so far (the same for every cell not done)
     out = lax.while_loop(cond, body, init)
     final = out[1]
     st = sufficient_stats(values, mask, row_cell, final, c, windings)
-    s2o = recentre(n0, s1_0, s2_0, params0.means, final.means)[1]
-    return final, out[4], out[3], st.loglik + old_part(n0, s2o, final)
+    s2o = recentre(n0, s1_0, s2_0, ref_means, final.means)[1]
+    return final, out[4], out[3], out[2], st.loglik + old_part(n0, s2o, final), (st.n, st.s1, st.s2)
 
 
 def _pad(a, n, fill=0):
@@ -125,39 +129,91 @@ def _pad(a, n, fill=0):
     return np.concatenate([a, np.full((n - len(a),) + a.shape[1:], fill, a.dtype)])
 
 
-def update_visited(cells: RaggedCells, cmap: CliffMap, stats: MapStats, priors, fit_settings, *, max_iter: int,
-                   tol: float) -> tuple[CliffMap, MapStats, np.ndarray, np.ndarray]:
-    """Stepwise EM of the map's cells (``cmap``/``stats``, already decayed) on their new samples ``cells`` (same
-    order); returns the updated map, its statistics, the EM iterations per cell and the final log-likelihood
-    (new samples + old part, nats, (C,))."""
+class _Run(NamedTuple):
+    """Stepwise-EM state of a group of cells (numpy, (C, ...)): mixtures, objective, iterations, converged, the
+    log-likelihood part and the new samples' E-step (n, s1, s2) under the mixtures."""
+
+    weights: np.ndarray
+    means: np.ndarray
+    covs: np.ndarray
+    alive: np.ndarray
+    obj: np.ndarray
+    n_iter: np.ndarray
+    conv: np.ndarray
+    loglik: np.ndarray
+    n: np.ndarray
+    s1: np.ndarray
+    s2: np.ndarray
+
+
+def _stepwise_group(cells: RaggedCells, run: _Run, ref_means, stats: MapStats, priors, fit_settings, *, upto: int,
+                    tol: float) -> _Run:
+    """:func:`_stepwise` on ``cells`` (one compiled shape per power of two of cells and rows) until ``upto``
+    iterations per cell; ``stats`` (count = old + new) centred on ``ref_means``."""
     c = cells.n_cells
-    cp, packed = _next_pow2(max(c, 1)), pack_rows(cells, fit_settings.row_length)
+    cp, packed = max(8, _next_pow2(c)), pack_rows(cells, fit_settings.row_length)
     rp = max(128, _next_pow2(len(packed.row_cell)))
-    covs = _pad(np.asarray(cmap.covs, np.float32), cp)
+    covs = _pad(np.asarray(run.covs, np.float32), cp)
     covs[c:] = np.eye(2, dtype=np.float32)
     f32 = lambda a: jnp.asarray(a, jnp.float32)  # noqa: E731
-    params0 = EMParams(f32(_pad(cmap.weights, cp)), f32(_pad(cmap.means, cp)), f32(covs),
-                       jnp.asarray(_pad(np.asarray(cmap.mask), cp, False)))
-    count = _pad(stats.count + cells.counts, cp)
-    params, n_iter, _, obj = _stepwise(
+    p0 = EMParams(f32(_pad(run.weights, cp)), f32(_pad(run.means, cp)), f32(covs),
+                  jnp.asarray(_pad(run.alive, cp, False)))
+    out = _stepwise(
         jnp.asarray(_pad(packed.values, rp)), jnp.asarray(_pad(packed.mask, rp, False)),
-        jnp.asarray(_pad(packed.row_cell, rp)), params0, f32(_pad(stats.n, cp)), f32(_pad(stats.s1, cp)),
-        f32(_pad(stats.s2, cp)), f32(count), PriorArrays.of(priors), jnp.float32(tol), jnp.int32(max_iter),
-        windings=int(fit_settings.windings))
-    new = dataclasses.replace(cmap, weights=params.weights[:c], means=params.means[:c], covs=params.covs[:c],
-                              mask=params.alive[:c])
+        jnp.asarray(_pad(packed.row_cell, rp)), p0, f32(_pad(ref_means, cp)), f32(_pad(stats.n, cp)),
+        f32(_pad(stats.s1, cp)), f32(_pad(stats.s2, cp)), f32(_pad(stats.count, cp)), PriorArrays.of(priors),
+        f32(_pad(run.obj, cp, -np.inf)), jnp.asarray(_pad(run.n_iter, cp), jnp.int32), jnp.float32(tol),
+        jnp.int32(upto), windings=int(fit_settings.windings))
+    params, n_iter, conv, obj, ll, (n, s1, s2) = jax.device_get(out)
+    cut = lambda a: np.asarray(a)[:c]  # noqa: E731
+    return _Run(cut(params.weights), cut(params.means), cut(params.covs), cut(params.alive), cut(obj), cut(n_iter),
+                cut(conv), cut(ll).astype(np.float64), cut(n).astype(np.float64),
+                cut(s1).astype(np.float64), cut(s2).astype(np.float64))
+
+
+def _put_rows(run: _Run, idx, part: _Run) -> _Run:
+    out = [np.array(a) for a in run]
+    for a, b in zip(out, part, strict=True):
+        a[idx] = b
+    return _Run(*out)
+
+
+def update_visited(cells: RaggedCells, cmap: CliffMap, stats: MapStats, priors, fit_settings, *, max_iter: int,
+                   tol: float, round_iter: int = 10) -> tuple[CliffMap, MapStats, np.ndarray, np.ndarray]:
+    """Stepwise EM of the map's cells (``cmap``/``stats``, already decayed) on their new samples ``cells`` (same
+    order); returns the updated map, its statistics, the EM iterations per cell and the final log-likelihood
+    (new samples + old part, nats, (C,)).
+
+    Per-group stopping: all cells run ``round_iter`` iterations, then only the cells still changing go on, in
+    rounds of ``round_iter`` on ever smaller groups, up to ``max_iter`` (each cell's iterations are what one long
+    run would give: a cell's EM depends only on its own rows)."""
+    c, k = cells.n_cells, cmap.n_components
+    stats = stats._replace(count=stats.count + cells.counts)
+    ref = np.asarray(cmap.means, np.float32)
+    run = _Run(np.asarray(cmap.weights), ref, np.asarray(cmap.covs), np.asarray(cmap.mask), np.full(c, -np.inf),
+               np.zeros(c, np.int32), np.zeros(c, bool), np.zeros(c), np.zeros((c, k)), np.zeros((c, k, 2)),
+               np.zeros((c, k, 2, 2)))
+    todo, upto = np.arange(c), 0
+    while len(todo) and upto < max_iter:
+        upto = min(max_iter, upto + round_iter)
+        sub = run if len(todo) == c else _Run(*(a[todo] for a in run))
+        sub = _stepwise_group(cells if len(todo) == c else cells.take(todo), sub, ref[todo], stats.take(todo), priors,
+                              fit_settings, upto=upto, tol=tol)
+        run = sub if len(todo) == c else _put_rows(run, todo, sub)
+        todo = todo[~sub.conv]
+    f32 = lambda a: jnp.asarray(a, jnp.float32)  # noqa: E731
+    new = dataclasses.replace(cmap, weights=f32(run.weights), means=f32(run.means), covs=f32(run.covs),
+                              mask=jnp.asarray(run.alive))
     new, perm = sort_components(new)
     # statistics under the final mixtures: old (re-centred, pruned slots dropped) + E-step of the new samples
-    n_old = np.take_along_axis(stats.n, perm, 1)
-    s1_old = np.take_along_axis(stats.s1, perm[..., None], 1)
-    s2_old = np.take_along_axis(stats.s2, perm[..., None, None], 1)
-    old_means = np.take_along_axis(np.asarray(cmap.means, np.float64), perm[..., None], 1)
-    s1o, s2o = recentre(n_old, s1_old, s2_old, old_means, np.asarray(new.means, np.float64))
-    n, s1, s2 = cell_stats(cells, new, windings=fit_settings.windings, row_length=fit_settings.row_length)
+    take = lambda a: np.take_along_axis(a, perm.reshape(perm.shape + (1,) * (a.ndim - 2)), 1)  # noqa: E731
+    s1o, s2o = recentre(take(stats.n), take(stats.s1), take(stats.s2), take(np.asarray(cmap.means, np.float64)),
+                        np.asarray(new.means, np.float64))
+    n, s1, s2 = take(run.n), take(run.s1), take(run.s2)
     live = np.asarray(new.mask)
-    st = stats._replace(n=np.where(live, n_old + n, 0.0), s1=np.where(live[..., None], s1o + s1, 0.0),
-                        s2=np.where(live[..., None, None], s2o + s2, 0.0))
-    return new, st, np.asarray(n_iter)[:c], np.asarray(obj, np.float64)[:c]
+    st = stats._replace(n=np.where(live, take(stats.n) + n, 0.0), s1=np.where(live[..., None], s1o + s1, 0.0),
+                        s2=np.where(live[..., None, None], s2o + s2, 0.0), count=stats.count - cells.counts)
+    return new, st, run.n_iter, run.loglik
 
 
 def sort_components(cmap: CliffMap) -> tuple[CliffMap, np.ndarray]:
@@ -217,25 +273,45 @@ def bic(loglik, cmap: CliffMap, count) -> np.ndarray:
     return -2.0 * np.asarray(loglik, np.float64) + (6 * k - 1) * np.log(np.maximum(np.asarray(count, np.float64), 2))
 
 
+def fit_births(cells: RaggedCells, priors, fit_settings, key, *, iters: int) -> CliffMap:
+    """The cells fitted on their new samples alone, as a start for births: the ``[fit]`` EM (with ``select =
+    "bic"`` the per-cell choice, K_max slots) but at most ``iters`` iterations before and after the choice (the born
+    components are refined by stepwise EM afterwards) and no statistics."""
+    f = fit_settings
+    opts = dict(tol=f.tol, windings=f.windings, row_length=f.row_length, bucket_slots=f.bucket_slots,
+                init_size=f.init_size, lloyd_iters=f.lloyd_iters, round_steps=f.round_steps, progress=False)
+    if getattr(f, "select", "fixed") == "bic":
+        from bayes_cliff.maps.select import fit_selected
+
+        priors = dataclasses.replace(priors, n_components=int(f.max_components))
+        return fit_selected(cells, priors, key, max_iter=iters, first_iter=iters, refit_iter=iters, **opts)
+    from bayes_cliff.maps.em import fit_em
+
+    return fit_em(cells, priors, key, max_iter=iters, **opts)
+
+
 def update_with_births(cells: RaggedCells, cmap: CliffMap, stats: MapStats, priors, fit_settings, key, *,
-                       max_iter: int, tol: float, k_max: int) -> tuple[CliffMap, MapStats]:
+                       max_iter: int, tol: float, k_max: int, birth_iter: int = 10,
+                       birth_max_iter: int = 20) -> tuple[CliffMap, MapStats]:
     """:func:`update_visited` from the map's mixtures and, in the cells with a free slot, again from the cell's
-    mixture plus components born from a fit of the new samples alone (:func:`~.stream.fit_cells`, the ``[fit]``
-    selection; :func:`birth_start`); per cell the result with the smaller BIC (:func:`bic`, old statistics
-    counted at their decayed weight) is kept. (Trying births only where the new samples' own fit has more
-    components than the cell was faster but missed the 0.02 nats/obs target at two of four ATC hours.)"""
+    mixture plus components born from a short fit of the new samples alone (:func:`fit_births`, the ``[fit]``
+    selection, ``birth_iter`` iterations; :func:`birth_start`); per cell the result with the smaller BIC
+    (:func:`bic`, old statistics counted at their decayed weight) is kept. The run from the birth start stops
+    after ``birth_max_iter`` iterations (most of its cells are still moving there; the next update goes on).
+    (Trying births only where the new samples' own fit has more components than the cell was faster but missed
+    the 0.02 nats/obs target at two of four ATC hours.)"""
     if cmap.n_components < k_max:
         cmap, stats = _pad_components(cmap, stats, k_max)
     kept, kept_st, _, ll_kept = update_visited(cells, cmap, stats, priors, fit_settings, max_iter=max_iter, tol=tol)
-    fresh = fit_cells(cells, cells.counts, priors, fit_settings, key).map
     live = np.asarray(cmap.mask).sum(1)
     cand = np.flatnonzero(live < cmap.n_components)  # (a full cell's birth start is its own mixture)
     if len(cand) == 0:
         return kept, kept_st
     sub = cells.take(cand)
-    start, start_st = birth_start(cmap.take(cand), stats.take(cand), fresh.take(cand), sub.counts)
-    born, born_st, _, ll_born = update_visited(sub, start, start_st, priors, fit_settings, max_iter=max_iter,
-                                               tol=tol)
+    fresh = fit_births(sub, priors, fit_settings, key, iters=birth_iter)
+    start, start_st = birth_start(cmap.take(cand), stats.take(cand), fresh, sub.counts)
+    born, born_st, _, ll_born = update_visited(sub, start, start_st, priors, fit_settings,
+                                               max_iter=min(max_iter, birth_max_iter), tol=tol)
     count = stats.count[cand] + sub.counts
     win = cand[bic(ll_born, born, count) < bic(ll_kept[cand], kept.take(cand), count)]
     at = np.searchsorted(cand, win)
@@ -296,7 +372,9 @@ def _batch_cells(members, keys, grid) -> RaggedCells:
 
 def update(online: OnlineMap, trajectories, *, decay: float = DEFAULT_DECAY, key: jax.Array | None = None,
            config=None, priors=None, resolution: float | None = None, radius: float | None = None, origin=None,
-           max_iter: int = 50, tol: float | None = None, births: bool = True, progress: bool = False) -> OnlineMap:
+           max_iter: int = 50, tol: float | None = None, births: bool = True, birth_iter: int = 10,
+           birth_max_iter: int = 20,
+           progress: bool = False) -> OnlineMap:
     """Update a map with a new batch of trajectories from its sufficient statistics (module docstring).
 
     :param online: an :class:`~bayes_cliff.maps.mapstats.OnlineMap` (``bc.fit(..., return_stats=True)``,
@@ -312,6 +390,9 @@ def update(online: OnlineMap, trajectories, *, decay: float = DEFAULT_DECAY, key
         the ``[fit] tol``).
     :param births: let visited cells gain components (:func:`update_with_births`: the cells are also fitted on
         the new samples alone, and per cell BIC keeps the stepwise result with or without the born components).
+        ``birth_iter``: most EM iterations of that fit, before and after its BIC choice (the born components
+        are refined by the stepwise EM that follows); ``birth_max_iter``: most stepwise iterations from the
+        birth start.
     :returns: the updated :class:`OnlineMap` (the input is not changed).
     """
     from bayes_cliff.maps.fit import resolve
@@ -351,7 +432,8 @@ def update(online: OnlineMap, trajectories, *, decay: float = DEFAULT_DECAY, key
             k_max = int(fset.max_components) if getattr(fset, "select", "fixed") == "bic" else priors.n_components
             new_map, new_stats = update_with_births(cells, cmap.take(visit), old, priors, fset,
                                                     jax.random.fold_in(key, 1), max_iter=max_iter, tol=tol,
-                                                    k_max=max(k_max, cmap.n_components))
+                                                    k_max=max(k_max, cmap.n_components), birth_iter=birth_iter,
+                                                    birth_max_iter=birth_max_iter)
         else:
             new_map, new_stats, _, _ = update_visited(cells, cmap.take(visit), old, priors, fset, max_iter=max_iter,
                                                       tol=tol)

@@ -146,3 +146,28 @@ def test_a_visited_cell_gains_the_component_of_a_new_flow():
     assert np.sort(off.min(1)).max() < 0.1 and set(off.argmin(1)) == {0, 1}  # one near 0, one near π
     w = np.asarray(born.map.weights)[c, live[c]]
     np.testing.assert_allclose(np.sort(w), [0.25, 0.75], atol=0.05)  # 200 of 800 samples in the new flow
+
+
+def test_per_group_stopping_equals_one_long_run(online, halves):
+    """Rounds of 3 iterations on ever smaller groups of still-moving cells give each cell the iterations, mixture
+    and statistics of one run of ``max_iter`` over all cells (a cell's stepwise EM depends only on its own rows)."""
+    from bayes_cliff.maps.fit import resolve
+    from bayes_cliff.maps.stream import gather_members
+    from bayes_cliff.maps.update import _batch_cells, _grid_of, map_keys, update_visited
+
+    grid = _grid_of(online, FIXED, None, None, None)
+    _, priors, fset, _ = resolve(FIXED, priors=None, engine="em")
+    members = gather_members(halves[1].observations(), grid)
+    keys = map_keys(online.map, grid)
+    visit = np.flatnonzero(np.isin(keys, members.cell_keys[members.moving > 0]))
+    cells = _batch_cells(members, keys[visit], grid)
+    cmap, stats = online.map.take(visit), online.stats.scaled(0.8).take(visit)
+    one = update_visited(cells, cmap, stats, priors, fset, max_iter=12, tol=fset.tol, round_iter=12)
+    rounds = update_visited(cells, cmap, stats, priors, fset, max_iter=12, tol=fset.tol, round_iter=3)
+    assert len(np.unique(one[2])) > 1  # cells stop at different iterations
+    np.testing.assert_array_equal(one[2], rounds[2])
+    np.testing.assert_array_equal(np.asarray(one[0].mask), np.asarray(rounds[0].mask))
+    for name in ("weights", "means", "covs"):
+        np.testing.assert_allclose(np.asarray(getattr(one[0], name)), np.asarray(getattr(rounds[0], name)), atol=1e-4)
+    np.testing.assert_allclose(one[1].n, rounds[1].n, rtol=1e-4, atol=1e-3)
+    np.testing.assert_allclose(one[3], rounds[3], rtol=1e-5)
