@@ -5,7 +5,9 @@ CLiFF map (EM, 1 m grid) and train the LSTM on the same draw; evaluate CLiFF-LHM
 test tracks (``_test`` files, >= 60 s), preset ``atc-paper``. Table: mean ± std over draws per (N, method);
 figure: ADE and FDE against N, shaded one std.
 
-    python -m analysis.data_efficiency [--quick] [--out paper/build]
+    python -m analysis.data_efficiency [--quick] [--out paper/build] [--lstm-only]
+
+``--lstm-only`` trains just the sweep's LSTMs into the cache (what ``bayes-cliff paper`` then reuses).
 """
 
 from __future__ import annotations
@@ -22,15 +24,51 @@ METRICS = ["ade_mean", "fde_mean", "ade_min5", "fde_min5", "n_people", "alive_sh
 TITLE = "Data efficiency: error at the longest horizon against the number of training tracks"
 
 
+def lstm_batch() -> int:
+    """How many LSTMs train at once: 1 on a CPU (the training step is compute-bound there, and ``vmap`` over
+    models is ~20 % slower per model than one at a time: ``benchmarks/bench_lstm.py``), all the sizes of one draw
+    on an accelerator (``BAYES_CLIFF_LSTM_BATCH`` overrides)."""
+    import os
+
+    import jax
+
+    env = os.environ.get("BAYES_CLIFF_LSTM_BATCH", "").strip()
+    return max(1, int(env)) if env.isdigit() else (1 if jax.default_backend() == "cpu" else 1_000)
+
+
+def train_lstms(ctx: Context, jobs: list[tuple[int, int]], batch: int | None = None) -> None:
+    """Train (into the cache) the LSTMs of ``jobs`` ((N, draw) pairs) that are not cached yet, ``batch`` at a time
+    (:func:`bayes_cliff.prediction.lstm.train_many`; each model is what :func:`analysis.common.train_lstm` trains,
+    under the same cache name and settings). With ``batch`` 1 this is just ``common.train_lstm`` per job."""
+    from bayes_cliff.prediction import lstm
+
+    batch = batch or lstm_batch()
+    s = ctx.settings
+    names = {j: (f"lstm-N{j[0]}-r{j[1]}", common.lstm_settings_dict(ctx, *j)) for j in jobs}
+    todo = [j for j in jobs if not ctx.cache.has(*names[j], kind="lstm")]
+    for i in common.progress(range(0, len(todo), batch), ctx, desc=f"LSTMs, {batch} at a time"):
+        group = todo[i:i + batch]
+        if len(group) == 1:
+            common.train_lstm(ctx, *group[0])
+            continue
+        models = lstm.train_many([common.training_set(ctx, n, r) for n, r in group], s.lstm_settings(),
+                                 keys=[common.key(s.seed, "lstm", r, n) for n, r in group], progress=ctx.progress)
+        for job, model in zip(group, models, strict=True):
+            ctx.cache.get(*names[job], lambda m=model: m, kind="lstm")
+
+
 def sweep(ctx: Context) -> pd.DataFrame:
     """Long metrics table over every (N, repetition, method, horizon): columns of ``evaluate`` + n_train, repetition.
 
-    Repetitions are the outer loop, so that an interrupted run already holds whole curves for the first draws.
+    Repetitions are the outer loop, so that an interrupted run already holds whole curves for the first draws; the
+    LSTMs of one draw are trained first (:func:`train_lstms`, together on an accelerator).
     """
     s = ctx.settings
     jobs = [(n, r) for r in range(s.repetitions) for n in s.sizes]
     parts = []
     for n, r in common.progress(jobs, ctx, desc="data efficiency (N, draw)"):
+        if n == s.sizes[0]:
+            train_lstms(ctx, [(m, r) for m in s.sizes])
         parts.append(common.cliff_metrics(ctx, n, r))
         parts.append(common.lstm_metrics(ctx, n, r))
     for r in range(s.repetitions):
@@ -91,6 +129,38 @@ def growth(summary: pd.DataFrame, method: str, metric: str) -> float:
     if len(g) < 2:
         return float("nan")
     return 100.0 * (g.loc[g.index.min()] / g.loc[g.index.max()] - 1.0)
+
+
+#: "approaches its best": the smallest N whose mean ADE is within this many per cent of the lowest over N
+NEAR_BEST_PCT = 5.0
+
+
+def near_best(summary: pd.DataFrame, method: str, metric: str = "ade_mean", pct: float = NEAR_BEST_PCT) -> float:
+    """Smallest N whose ``metric`` is within ``pct`` % of ``method``'s lowest over N (NaN without data)."""
+    g = summary[summary["method"] == method].set_index("n_train")[metric].sort_index()
+    if not len(g) or not np.isfinite(g.min()):
+        return float("nan")
+    return float(g.index[g <= g.min() * (1 + pct / 100)][0])
+
+
+def lstm_claims(summary: pd.DataFrame, horizon: float, where: str, growth_row: bool = True) -> list[dict]:
+    """The paper's two LSTM rows (35 % / 27 % worse at 100 than at 1000 tracks; ~600 tracks to approach its best)
+    on one summary (``where`` says which protocol and people; ``growth_row=False``: only the second)."""
+    ns = sorted(summary["n_train"].unique())
+    a, f = growth(summary, "lstm", "ade_mean"), growth(summary, "lstm", "fde_mean")
+    n_best = near_best(summary, "lstm")
+    best_at = summary[summary["method"] == "lstm"].set_index("n_train")["ade_mean"].idxmin()
+    rows = [
+        {"claim": f"LSTM degrades from {ns[-1]} to {ns[0]} training tracks at {horizon:g} s ({where}; "
+                  "ADE growth > 10%)",
+         "paper": "ADE +35%, FDE +27% (1000 -> 100)", "this_run": f"ADE {a:+.1f}%, FDE {f:+.1f}%",
+         "holds": bool(a > 10)},
+        {"claim": f"LSTM needs about 600 tracks to approach its best at {horizon:g} s ({where}; smallest N with ADE "
+                  f"within {NEAR_BEST_PCT:g}% of its lowest, 400..800 counts as about 600)",
+         "paper": "~600 tracks", "this_run": f"N = {n_best:.0f} (lowest ADE at N = {best_at})",
+         "holds": bool(400 <= n_best <= 800)},
+    ]
+    return rows if growth_row else rows[1:]
 
 
 def claims(summary: pd.DataFrame, horizon: float) -> list[dict]:
@@ -166,6 +236,9 @@ def run(ctx: Context) -> StageResult:
     both = compared(ctx, s.horizon)
     both_claims = common.protocol_claims(both, s.horizon, "for every N")
     cl += both_claims
+    cl += lstm_claims(summary, s.horizon, "paper protocol, every method's own people", growth_row=False)
+    for pr in common.PROTOCOLS:
+        cl += lstm_claims(both[both["protocol"] == pr], s.horizon, f"{pr} protocol, the same people for every method")
     fig_both = protocol_figure(both, ctx, s.horizon)
     people = summary["n_people"].median() if "n_people" in summary else np.nan
     alive = summary[summary["method"] == "cliff"].set_index("n_train")["alive_share"]
@@ -208,8 +281,30 @@ def run(ctx: Context) -> StageResult:
     )
 
 
+def train_all(ctx: Context) -> StageResult:
+    """Only the LSTMs of the sweep, into the cache (``--lstm-only``): what a later full run reuses."""
+    import time
+
+    s = ctx.settings
+    t0 = time.perf_counter()
+    jobs = [(n, r) for r in range(s.repetitions) for n in s.sizes]
+    train_lstms(ctx, jobs)
+    rows = []
+    for n, r in jobs:
+        info = common.train_lstm(ctx, n, r).info
+        rows.append({"N": n, "draw": r, "steps": info["steps"], "best_step": info["best_step"],
+                     "best_val_loss": round(float(info["best_val_loss"]), 4), "stop_reason": info["stop_reason"]})
+    text = f"{len(jobs)} LSTMs in the cache; this call took {time.perf_counter() - t0:.0f} s"
+    return StageResult(name="data_efficiency_lstms", title="LSTMs of the data-efficiency sweep", text=text,
+                       tables={"data_efficiency_lstms": pd.DataFrame(rows)})
+
+
 def main(argv: list[str] | None = None) -> int:
-    common.script_main(run, __doc__.splitlines()[0], argv)
+    """``--lstm-only``: train the sweep's LSTMs into the cache and print their records (no maps, no metrics)."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    only = "--lstm-only" in argv
+    common.script_main(train_all if only else run, __doc__.splitlines()[0],
+                       [a for a in argv if a != "--lstm-only"])
     return 0
 
 

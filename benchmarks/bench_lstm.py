@@ -1,6 +1,7 @@
 """LSTM baseline benchmark on ATC (1 Hz copy): training time, inference time, jit+scan vs a plain loop, ADE/FDE.
 
     python benchmarks/bench_lstm.py [--sizes 1000] [--seed 0] [--loop-steps 3]
+    python benchmarks/bench_lstm.py --sizes 100 1000 --batch-draws 5 --batch-only [--max-steps 300]
 
 Trains with ``lstm.train`` (the recipe of ``--model``, default ``models/lstm-atc-paper.toml``: until validation
 stops improving; the target is under 5 minutes for 1,000 tracks on a 2-core machine) on N ``_train`` tracks long
@@ -8,6 +9,9 @@ enough for 3 observed points + 60 s (drawn with
 ``Trajectories.subset``), predicts the ``_test`` tracks >= 60 s, and prints: input sizes, steps, wall time,
 steps/s; inference time after compilation; the time of one jitted ``lax.scan`` training step vs the same step as a
 plain Python loop over time steps calling the cell (eager); ADE/FDE at 10..60 s with a constant-velocity baseline.
+
+``--batch-draws D`` times D trainings per size one after another against the same D trained together
+(``lstm.train_many``, one ``vmap``-ed step over the models) and prints the ratio.
 
 ADE/FDE here (a small stand-in for the evaluation module): per person, errors at steps k = 1, 2, ... against the
 ground truth interpolated at the predicted times, only while that time is within the track; at horizon h a person
@@ -97,6 +101,37 @@ def time_loop_vs_jit(settings, inputs, targets, norm, key, loop_steps):
     return t_fast, t_slow
 
 
+def batched_vs_sequential(train_all, settings, sizes, draws, key):
+    """Wall time of ``draws`` trainings per N one after another (``lstm.train``) vs together (``lstm.train_many``).
+
+    Draw d uses ``fold_in(key, d)``; prints both wall times, the ratio and how far the two results are apart.
+    """
+    for n in sizes:
+        keys = [jax.random.fold_in(key, d) for d in range(draws)]
+        sets = [train_all] * draws
+        t0 = time.perf_counter()
+        alone = [lstm.train(t, settings, key=k, tracks=n, progress=False) for t, k in zip(sets, keys, strict=True)]
+        t_seq = time.perf_counter() - t0
+        load_seq = os.getloadavg()[0]
+        t0 = time.perf_counter()
+        together = lstm.train_many(sets, settings, keys=keys, tracks=n, progress=False)
+        t_bat = time.perf_counter() - t0
+        steps = [m.info["steps"] for m in alone]
+        same = sum(a.info["best_step"] == b.info["best_step"] and a.info["steps"] == b.info["steps"]
+                   for a, b in zip(alone, together, strict=True))
+        diff = max(float(np.max(np.abs(np.asarray(x) - np.asarray(y))))
+                   for a, b in zip(alone, together, strict=True)
+                   for x, y in zip(jax.tree.leaves(eqx.filter(a.model, eqx.is_array)),
+                                   jax.tree.leaves(eqx.filter(b.model, eqx.is_array)), strict=True))
+        print(
+            f"\n== {draws} draws of N = {n} ({[m.info['train_windows'] for m in alone]} training windows; steps run"
+            f" {steps}, budget {settings.max_steps}): one at a time {t_seq:.1f} s (load {load_seq:.2f}),"
+            f" together (vmap over {draws} models) {t_bat:.1f} s (load {os.getloadavg()[0]:.2f}):"
+            f" ratio sequential / batched {t_seq / t_bat:.2f}x; same steps and best step in {same}/{draws},"
+            f" largest weight difference {diff:.2g}"
+        )
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--sizes", type=int, nargs="+", default=[1000])
@@ -107,6 +142,9 @@ def main(argv=None) -> int:
     ap.add_argument("--max-steps", type=int, default=None, help="override the step budget")
     ap.add_argument("--window-stride", type=int, default=None, help="override the window stride")
     ap.add_argument("--save-dir", default=None, help="also save each trained model here")
+    ap.add_argument("--batch-draws", type=int, default=0,
+                    help="also time this many draws per size trained one at a time vs together (vmap), e.g. 5")
+    ap.add_argument("--batch-only", action="store_true", help="only the --batch-draws comparison")
     args = ap.parse_args(argv)
 
     from bayes_cliff import config
@@ -145,6 +183,10 @@ def main(argv=None) -> int:
 
     score("cvm", t, xy)
     key = jax.random.key(args.seed)
+    if args.batch_draws > 0:
+        batched_vs_sequential(train_all, settings, args.sizes, args.batch_draws, key)
+        if args.batch_only:
+            return 0
     for n in args.sizes:
         t0 = time.perf_counter()
         trained = lstm.train(train_all, settings, key=key, tracks=n, progress=False)

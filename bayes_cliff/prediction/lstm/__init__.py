@@ -39,9 +39,9 @@ candidate set, :func:`training_candidates`); the validation split, initialisatio
 ``fold_in(key, 1)``.
 
 Modules: :mod:`.settings` (``[lstm]`` table), :mod:`.model` (LSTM, normaliser, displacements), :mod:`.windows`
-(windows from tracks), :mod:`.schedule` (reduce-on-plateau, early stopping), :mod:`.train`, :mod:`.curves` (the
-training record as a table), :mod:`.weights` (the ``.npz`` file), :mod:`.prediction`. The plain-loop
-references used by tests and benchmarks are in :mod:`bayes_cliff.loops.lstm`.
+(windows from tracks), :mod:`.schedule` (reduce-on-plateau, early stopping), :mod:`.train` (one model, or M at
+once with ``train_many``), :mod:`.curves` (the training record as a table), :mod:`.weights` (the ``.npz`` file),
+:mod:`.prediction`. The plain-loop references used by tests and benchmarks are in :mod:`bayes_cliff.loops.lstm`.
 """
 
 from __future__ import annotations
@@ -63,12 +63,15 @@ from bayes_cliff.prediction.lstm.schedule import Plateau
 from bayes_cliff.prediction.lstm.settings import LR_SCHEDULES, LSTMSettings
 from bayes_cliff.prediction.lstm.train import (
     TrainingDiverged,
+    cached_chunk,
     cached_train_step,
     fit_arrays,
+    fit_many,
     make_optimizer,
     make_train_step,
     split_tracks,
     train,
+    train_many,
 )
 from bayes_cliff.prediction.lstm.weights import FORMAT, VERSION, load, save
 from bayes_cliff.prediction.lstm.windows import (
@@ -84,8 +87,9 @@ from bayes_cliff.prediction.lstm.windows import (
 
 __all__ = [
     "FORMAT", "LR_SCHEDULES", "LSTM", "LSTMSettings", "Normaliser", "PREDICT_CHUNK", "Plateau", "RATE_TOLERANCE",
-    "TrainedLSTM", "TrainingDiverged", "VERSION", "at_rate", "cached_train_step", "curves_table", "displacements",
-    "fit_arrays", "init_model", "is_complete", "load", "loss_fn", "make_optimizer", "make_train_step",
+    "TrainedLSTM", "TrainingDiverged", "VERSION", "at_rate", "cached_chunk", "cached_train_step", "curves_table",
+    "displacements",
+    "fit_arrays", "fit_many", "init_model", "is_complete", "load", "loss_fn", "make_optimizer", "make_train_step",
     "padded_to_tracks", "predict", "predict_tracks", "rollout", "rollout_jit", "save", "split_tracks",
-    "track_windows", "tracks_of", "train", "training_candidates", "window_losses", "windows",
+    "track_windows", "tracks_of", "train", "train_many", "training_candidates", "window_losses", "windows",
 ]
