@@ -36,16 +36,59 @@ def lstm_batch() -> int:
     return max(1, int(env)) if env.isdigit() else (1 if jax.default_backend() == "cpu" else 1_000)
 
 
-def train_lstms(ctx: Context, jobs: list[tuple[int, int]], batch: int | None = None) -> None:
+def lstm_workers() -> int:
+    """How many processes train LSTMs side by side: one per core on a CPU (a training runs its compute-bound step
+    on one core: ``benchmarks/bench_lstm.py``), one on an accelerator (``BAYES_CLIFF_LSTM_WORKERS`` overrides;
+    1: in this process)."""
+    import os
+
+    import jax
+
+    env = os.environ.get("BAYES_CLIFF_LSTM_WORKERS", "").strip()
+    if env.isdigit():
+        return max(1, int(env))
+    return (os.cpu_count() or 1) if jax.default_backend() == "cpu" else 1
+
+
+def _train_in_worker(settings, out: str, data_dir: str | None, job: tuple[int, int]) -> tuple[int, int]:
+    """One LSTM of the sweep trained into the cache under ``out`` by a worker process (its own context)."""
+    from analysis.runner import make_context
+
+    ctx = make_context(settings, out, data_dir=data_dir, use_cache=True, progress=False)
+    common.train_lstm(ctx, *job)
+    return job
+
+
+def _train_in_processes(ctx: Context, todo: list[tuple[int, int]], workers: int) -> None:
+    """``todo`` trained by ``workers`` spawned processes, each writing its models to the shared cache (what a
+    later :func:`analysis.common.train_lstm` finds); a failed training fails the stage, as in-process."""
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor, as_completed
+
+    args = (ctx.settings, str(ctx.out), None if ctx.data_dir is None else str(ctx.data_dir))
+    with ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn")) as pool:
+        futures = [pool.submit(_train_in_worker, *args, job) for job in todo]
+        for future in common.progress(as_completed(futures), ctx, desc=f"LSTMs, {workers} processes",
+                                      total=len(futures)):
+            future.result()
+            ctx.cache._count(hit=False)
+
+
+def train_lstms(ctx: Context, jobs: list[tuple[int, int]], batch: int | None = None,
+                workers: int | None = None) -> None:
     """Train (into the cache) the LSTMs of ``jobs`` ((N, draw) pairs) that are not cached yet, ``batch`` at a time
     (:func:`bayes_cliff.prediction.lstm.train_many`; each model is what :func:`analysis.common.train_lstm` trains,
-    under the same cache name and settings). With ``batch`` 1 this is just ``common.train_lstm`` per job."""
+    under the same cache name and settings). With ``batch`` 1 this is ``common.train_lstm`` per job, spread over
+    ``workers`` processes (:func:`lstm_workers`) when the run has an on-disk cache and the default data loader."""
     from bayes_cliff.prediction import lstm
 
     batch = batch or lstm_batch()
     s = ctx.settings
     names = {j: (f"lstm-N{j[0]}-r{j[1]}", common.lstm_settings_dict(ctx, *j)) for j in jobs}
     todo = [j for j in jobs if not ctx.cache.has(*names[j], kind="lstm")]
+    workers = min(workers or lstm_workers(), len(todo))
+    if batch == 1 and workers > 1 and isinstance(ctx, Context) and ctx.cache.root is not None and ctx.loader is None:
+        return _train_in_processes(ctx, todo, workers)
     for i in common.progress(range(0, len(todo), batch), ctx, desc=f"LSTMs, {batch} at a time"):
         group = todo[i:i + batch]
         if len(group) == 1:

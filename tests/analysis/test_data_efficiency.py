@@ -60,3 +60,22 @@ def test_lstms_trained_together_are_cached_as_the_single_training_would_be(ctx):
     for x, y in zip(jax.tree.leaves(eqx.filter(batched[1].model, eqx.is_array)),
                     jax.tree.leaves(eqx.filter(alone.model, eqx.is_array)), strict=True):
         np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-4, atol=1e-5)
+
+
+@pytest.mark.slow
+def test_lstms_trained_in_worker_processes_equal_the_in_process_training(tmp_path):
+    from analysis.runner import PaperSettings, make_context
+
+    s = PaperSettings.quick(seed=0)
+    ctx = make_context(s, tmp_path / "run", progress=False)
+    jobs = [(100, 0), (100, 1)]
+    data_efficiency.train_lstms(ctx, jobs, batch=1, workers=2)  # two spawned processes, one model each
+    assert ctx.cache.stats["-"] == [0, 2, 0.0]
+    assert all(ctx.cache.has(f"lstm-N{n}-r{r}", common.lstm_settings_dict(ctx, n, r), kind="lstm") for n, r in jobs)
+    cached = common.train_lstm(ctx, 100, 1)
+    assert ctx.cache.stats["-"][:2] == [1, 2]  # found, not retrained
+    alone = common.train_lstm(make_context(s, tmp_path / "none", use_cache=False, progress=False), 100, 1)
+    assert cached.info["best_step"] == alone.info["best_step"]
+    for x, y in zip(jax.tree.leaves(eqx.filter(cached.model, eqx.is_array)),
+                    jax.tree.leaves(eqx.filter(alone.model, eqx.is_array)), strict=True):
+        np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-5, atol=1e-6)
