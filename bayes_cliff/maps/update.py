@@ -20,8 +20,10 @@ seen, centred on its means) and a new batch of trajectories:
 **Births** (``births=True``, the default): the BIC choice of :mod:`~.select` leaves cells seen little with one
 component, and stepwise EM alone never adds one. So the visited cells are also fitted on the new samples alone
 (:func:`fit_births`: a short fit with the ``[fit]`` selection), their heaviest components fill the cell's dead
-slots (up to K_max), stepwise EM runs from that start too, and per cell the result with the smaller BIC
-(−2·log-likelihood + (6K − 1) log N, old data by their decayed statistics) is kept (:func:`update_with_births`).
+slots (up to K_max), stepwise EM runs from that start too — only in the cells where that fit beats the current
+mixture on the new samples by more than the born components' BIC price (:func:`birth_screen`) — and per cell
+the result with the smaller BIC (−2·log-likelihood + (6K − 1) log N, old data by their decayed statistics) is
+kept (:func:`update_with_births`). Stepwise EM runs in the fit's fixed-size row buckets (one compiled shape).
 Cells with fewer than ``min_count`` moving samples in one batch that are not in the map are left
 out (as in a fit of that batch alone).
 """
@@ -40,7 +42,7 @@ from jax import lax
 
 from bayes_cliff.angles import wrap_pi
 from bayes_cliff.errors import DataWarning, SettingsError
-from bayes_cliff.maps.cells import RaggedCells, pack_rows
+from bayes_cliff.maps.cells import RaggedCells, _ranges, pack_rows, row_buckets
 from bayes_cliff.maps.cliffmap import CliffMap
 from bayes_cliff.maps.em import EMParams, PriorArrays, SuffStats, log_prior, m_step, sufficient_stats
 from bayes_cliff.maps.mapstats import MapStats, OnlineMap
@@ -55,6 +57,13 @@ from bayes_cliff.maps.stream import (
 
 #: default forgetting factor per update (chosen on the ATC hours, ``benchmarks/bench_scale.py --update``)
 DEFAULT_DECAY = 0.8
+#: visited cells whose new moving samples are fewer than this share of their effective (decayed) count run no EM
+#: (off by default; defaults chosen on the ATC hours 9-11 -> 13 only, scored on hour 14 ``_test``)
+SKIP_SHARE: float | None = None
+#: births screen (:func:`birth_screen`, nats; None: every visited cell with a free slot gets a birth run)
+BIRTH_GAIN: float | None = 0.0
+#: births fit only where the new samples fit the cell worse than its old data by this much (:func:`surprise`)
+BIRTH_SURPRISE: float | None = None
 _LOG_2PI = float(np.log(2 * np.pi))
 
 
@@ -87,7 +96,8 @@ def _stepwise(values, mask, row_cell, params0: EMParams, ref_means, n0, s1_0, s2
     """EM on the new rows with the old statistics (centred on ``ref_means``) fixed, from ``params0`` (previous
     objective ``obj0``, −inf at the start; ``iter0`` iterations done so far, per cell). Returns (params,
     iterations per cell, converged, objective per cell, the final log-likelihood part of the objective per cell:
-    new log-likelihood + old part, no prior; and the new rows' E-step (n, s1, s2) under the final params)."""
+    new log-likelihood + old part, no prior; the new rows' log-likelihood alone; and their E-step (n, s1, s2)
+    under the final params). ``max_iter`` = 0: only that E-step, under ``params0``."""
     c = params0.weights.shape[0]
     n_eff = jnp.maximum(count, 1.0)
 
@@ -121,7 +131,7 @@ def _stepwise(values, mask, row_cell, params0: EMParams, ref_means, n0, s1_0, s2
     final = out[1]
     st = sufficient_stats(values, mask, row_cell, final, c, windings)
     s2o = recentre(n0, s1_0, s2_0, ref_means, final.means)[1]
-    return final, out[4], out[3], out[2], st.loglik + old_part(n0, s2o, final), (st.n, st.s1, st.s2)
+    return final, out[4], out[3], out[2], st.loglik + old_part(n0, s2o, final), st.loglik, (st.n, st.s1, st.s2)
 
 
 def _pad(a, n, fill=0):
@@ -131,7 +141,8 @@ def _pad(a, n, fill=0):
 
 class _Run(NamedTuple):
     """Stepwise-EM state of a group of cells (numpy, (C, ...)): mixtures, objective, iterations, converged, the
-    log-likelihood part and the new samples' E-step (n, s1, s2) under the mixtures."""
+    log-likelihood part (new samples + old part), the new samples' log-likelihood alone and their E-step
+    (n, s1, s2) under the mixtures."""
 
     weights: np.ndarray
     means: np.ndarray
@@ -141,34 +152,53 @@ class _Run(NamedTuple):
     n_iter: np.ndarray
     conv: np.ndarray
     loglik: np.ndarray
+    ll_new: np.ndarray
     n: np.ndarray
     s1: np.ndarray
     s2: np.ndarray
 
 
-def _stepwise_group(cells: RaggedCells, run: _Run, ref_means, stats: MapStats, priors, fit_settings, *, upto: int,
-                    tol: float) -> _Run:
-    """:func:`_stepwise` on ``cells`` (one compiled shape per power of two of cells and rows) until ``upto``
-    iterations per cell; ``stats`` (count = old + new) centred on ``ref_means``."""
-    c = cells.n_cells
-    cp, packed = max(8, _next_pow2(c)), pack_rows(cells, fit_settings.row_length)
-    rp = max(128, _next_pow2(len(packed.row_cell)))
-    covs = _pad(np.asarray(run.covs, np.float32), cp)
+def _stepwise_bucket(values, mask, row_cell, run: _Run, ref_means, stats: MapStats, prior, size: int, *, upto: int,
+                     tol: float, windings: int) -> _Run:
+    """:func:`_stepwise` on one bucket (rows and cells padded to ``size``)."""
+    c = len(run.obj)
+    covs = _pad(np.asarray(run.covs, np.float32), size)
     covs[c:] = np.eye(2, dtype=np.float32)
     f32 = lambda a: jnp.asarray(a, jnp.float32)  # noqa: E731
-    p0 = EMParams(f32(_pad(run.weights, cp)), f32(_pad(run.means, cp)), f32(covs),
-                  jnp.asarray(_pad(run.alive, cp, False)))
+    p0 = EMParams(f32(_pad(run.weights, size)), f32(_pad(run.means, size)), f32(covs),
+                  jnp.asarray(_pad(run.alive, size, False)))
     out = _stepwise(
-        jnp.asarray(_pad(packed.values, rp)), jnp.asarray(_pad(packed.mask, rp, False)),
-        jnp.asarray(_pad(packed.row_cell, rp)), p0, f32(_pad(ref_means, cp)), f32(_pad(stats.n, cp)),
-        f32(_pad(stats.s1, cp)), f32(_pad(stats.s2, cp)), f32(_pad(stats.count, cp)), PriorArrays.of(priors),
-        f32(_pad(run.obj, cp, -np.inf)), jnp.asarray(_pad(run.n_iter, cp), jnp.int32), jnp.float32(tol),
-        jnp.int32(upto), windings=int(fit_settings.windings))
-    params, n_iter, conv, obj, ll, (n, s1, s2) = jax.device_get(out)
-    cut = lambda a: np.asarray(a)[:c]  # noqa: E731
+        jnp.asarray(_pad(values, size)), jnp.asarray(_pad(mask, size, False)), jnp.asarray(_pad(row_cell, size)), p0,
+        f32(_pad(ref_means, size)), f32(_pad(stats.n, size)), f32(_pad(stats.s1, size)), f32(_pad(stats.s2, size)),
+        f32(_pad(stats.count, size)), prior, f32(_pad(run.obj, size, -np.inf)),
+        jnp.asarray(_pad(run.n_iter, size), jnp.int32), jnp.float32(tol), jnp.int32(upto), windings=windings)
+    params, n_iter, conv, obj, ll, ll_new, (n, s1, s2) = jax.device_get(out)
+    cut = lambda a, t=None: np.asarray(a)[:c].astype(t) if t else np.asarray(a)[:c]  # noqa: E731
     return _Run(cut(params.weights), cut(params.means), cut(params.covs), cut(params.alive), cut(obj), cut(n_iter),
-                cut(conv), cut(ll).astype(np.float64), cut(n).astype(np.float64),
-                cut(s1).astype(np.float64), cut(s2).astype(np.float64))
+                cut(conv), cut(ll, np.float64), cut(ll_new, np.float64), cut(n, np.float64), cut(s1, np.float64),
+                cut(s2, np.float64))
+
+
+def _stepwise_group(cells: RaggedCells, run: _Run, ref_means, stats: MapStats, priors, fit_settings, *, upto: int,
+                    tol: float) -> _Run:
+    """:func:`_stepwise` on ``cells`` until ``upto`` iterations per cell, in the fit's fixed-size row buckets
+    (``bucket_slots`` observations, cells and rows padded to ``bucket_slots / row_length``: one compiled shape
+    for every group, hour and process; a cell larger than a bucket gets a power-of-two bucket of its own);
+    ``stats`` (count = old + new) centred on ``ref_means``."""
+    f = fit_settings
+    packed = pack_rows(cells, f.row_length)
+    rpb = max(1, int(f.bucket_slots) // int(f.row_length))
+    prior, out = PriorArrays.of(priors), None
+    for idx in row_buckets(packed.n_rows, rpb):
+        rows = _ranges(packed.first_row[idx], packed.n_rows[idx])
+        row_cell = np.repeat(np.arange(len(idx), dtype=np.int32), packed.n_rows[idx])
+        part = _stepwise_bucket(packed.values[rows], packed.mask[rows], row_cell, _Run(*(a[idx] for a in run)),
+                                ref_means[idx], stats.take(idx), prior, max(rpb, _next_pow2(len(rows))), upto=upto,
+                                tol=tol, windings=int(f.windings))
+        out = _Run(*(np.zeros((len(run.obj),) + a.shape[1:], a.dtype) for a in part)) if out is None else out
+        for a, b in zip(out, part, strict=True):
+            a[idx] = b
+    return out
 
 
 def _put_rows(run: _Run, idx, part: _Run) -> _Run:
@@ -179,21 +209,28 @@ def _put_rows(run: _Run, idx, part: _Run) -> _Run:
 
 
 def update_visited(cells: RaggedCells, cmap: CliffMap, stats: MapStats, priors, fit_settings, *, max_iter: int,
-                   tol: float, round_iter: int = 10) -> tuple[CliffMap, MapStats, np.ndarray, np.ndarray]:
+                   tol: float, round_iter: int = 10, frozen=None):
     """Stepwise EM of the map's cells (``cmap``/``stats``, already decayed) on their new samples ``cells`` (same
-    order); returns the updated map, its statistics, the EM iterations per cell and the final log-likelihood
-    (new samples + old part, nats, (C,)).
+    order); returns the updated map, its statistics, the EM iterations per cell, the final log-likelihood
+    (new samples + old part, nats, (C,)) and the new samples' log-likelihood alone (nats, (C,)).
 
     Per-group stopping: all cells run ``round_iter`` iterations, then only the cells still changing go on, in
     rounds of ``round_iter`` on ever smaller groups, up to ``max_iter`` (each cell's iterations are what one long
-    run would give: a cell's EM depends only on its own rows)."""
+    run would give: a cell's EM depends only on its own rows). Cells in ``frozen`` (bool (C,)) run no EM: one
+    E-step of their new samples under their mixture, added to their statistics (mixture unchanged)."""
     c, k = cells.n_cells, cmap.n_components
     stats = stats._replace(count=stats.count + cells.counts)
     ref = np.asarray(cmap.means, np.float32)
     run = _Run(np.asarray(cmap.weights), ref, np.asarray(cmap.covs), np.asarray(cmap.mask), np.full(c, -np.inf),
-               np.zeros(c, np.int32), np.zeros(c, bool), np.zeros(c), np.zeros((c, k)), np.zeros((c, k, 2)),
-               np.zeros((c, k, 2, 2)))
-    todo, upto = np.arange(c), 0
+               np.zeros(c, np.int32), np.zeros(c, bool), np.zeros(c), np.zeros(c), np.zeros((c, k)),
+               np.zeros((c, k, 2)), np.zeros((c, k, 2, 2)))
+    frozen = np.ones(c, bool) if max_iter <= 0 else np.zeros(c, bool) if frozen is None else np.asarray(frozen, bool)
+    if frozen.any():
+        idx = np.flatnonzero(frozen)
+        part = _stepwise_group(cells.take(idx), _Run(*(a[idx] for a in run)), ref[idx], stats.take(idx), priors,
+                               fit_settings, upto=0, tol=tol)
+        run = _put_rows(run, idx, part._replace(conv=np.ones(len(idx), bool)))
+    todo, upto = np.flatnonzero(~frozen), 0
     while len(todo) and upto < max_iter:
         upto = min(max_iter, upto + round_iter)
         sub = run if len(todo) == c else _Run(*(a[todo] for a in run))
@@ -213,7 +250,7 @@ def update_visited(cells: RaggedCells, cmap: CliffMap, stats: MapStats, priors, 
     live = np.asarray(new.mask)
     st = stats._replace(n=np.where(live, take(stats.n) + n, 0.0), s1=np.where(live[..., None], s1o + s1, 0.0),
                         s2=np.where(live[..., None, None], s2o + s2, 0.0), count=stats.count - cells.counts)
-    return new, st, run.n_iter, run.loglik
+    return new, st, run.n_iter, run.loglik, run.ll_new
 
 
 def sort_components(cmap: CliffMap) -> tuple[CliffMap, np.ndarray]:
@@ -290,28 +327,74 @@ def fit_births(cells: RaggedCells, priors, fit_settings, key, *, iters: int) -> 
     return fit_em(cells, priors, key, max_iter=iters, **opts)
 
 
+def new_loglik(cells: RaggedCells, cmap: CliffMap, priors, fit_settings) -> np.ndarray:
+    """Log-likelihood of each cell's samples ``cells`` under ``cmap`` (same cells; nats, (C,)): one E-step in the
+    stepwise buckets."""
+    c, k = cmap.n_locations, cmap.n_components
+    z = np.zeros(c)
+    run = _Run(np.asarray(cmap.weights), np.asarray(cmap.means), np.asarray(cmap.covs), np.asarray(cmap.mask),
+               np.full(c, -np.inf), np.zeros(c, np.int32), z > 0, z, z, np.zeros((c, k)), np.zeros((c, k, 2)),
+               np.zeros((c, k, 2, 2)))
+    stats = MapStats(n=np.zeros((c, k)), s1=np.zeros((c, k, 2)), s2=np.zeros((c, k, 2, 2)),
+                     count=np.asarray(cells.counts, np.float64), samples=np.asarray(cells.counts, np.float64))
+    return _stepwise_group(cells, run, run.means, stats, priors, fit_settings, upto=0, tol=0.0).ll_new
+
+
+def birth_screen(ll_fresh, ll_kept, n_born, count, gain: float) -> np.ndarray:
+    """Cells worth a birth run (bool): the new samples' own fit beats the kept mixture on them by more than the
+    BIC price of the born components, ``ll_fresh − ll_kept − 3·n_born·log N > gain`` (nats; N the effective
+    count; a cell with nothing to be born never passes)."""
+    price = 3.0 * np.asarray(n_born, np.float64) * np.log(np.maximum(np.asarray(count, np.float64), 2))
+    return (np.asarray(n_born) > 0) & (np.asarray(ll_fresh) - np.asarray(ll_kept) - price > gain)
+
+
+def surprise(ll_total, ll_new, n_old, n_new) -> np.ndarray:
+    """How much worse the new samples fit a cell's mixture than its old data (nats per sample, (C,)): the old
+    part of the objective per old sample, (ll_total − ll_new) / N_old, minus ll_new / n_new (0: as well; the old
+    part is the expected complete-data log-likelihood, so a mixture's own data score ≤ 0 here by their entropy)."""
+    ll_total, ll_new = np.asarray(ll_total, np.float64), np.asarray(ll_new, np.float64)
+    return (ll_total - ll_new) / np.maximum(np.asarray(n_old, np.float64), 1e-9) - ll_new / np.maximum(
+        np.asarray(n_new, np.float64), 1.0)
+
+
 def update_with_births(cells: RaggedCells, cmap: CliffMap, stats: MapStats, priors, fit_settings, key, *,
-                       max_iter: int, tol: float, k_max: int, birth_iter: int = 10,
-                       birth_max_iter: int = 20) -> tuple[CliffMap, MapStats]:
+                       max_iter: int, tol: float, k_max: int, birth_iter: int = 10, birth_max_iter: int = 20,
+                       frozen=None, birth_gain: float | None = None,
+                       birth_surprise: float | None = None) -> tuple[CliffMap, MapStats]:
     """:func:`update_visited` from the map's mixtures and, in the cells with a free slot, again from the cell's
     mixture plus components born from a short fit of the new samples alone (:func:`fit_births`, the ``[fit]``
     selection, ``birth_iter`` iterations; :func:`birth_start`); per cell the result with the smaller BIC
     (:func:`bic`, old statistics counted at their decayed weight) is kept. The run from the birth start stops
     after ``birth_max_iter`` iterations (most of its cells are still moving there; the next update goes on).
+    ``frozen`` cells (bool (C,)) run no EM and no births (:func:`update_visited`). ``birth_gain`` (nats, None:
+    off): the birth run only in the cells that pass :func:`birth_screen`. ``birth_surprise`` (nats per sample,
+    None: off): the births fit only in the cells whose :func:`surprise` (after the kept run) exceeds it.
     (Trying births only where the new samples' own fit has more components than the cell was faster but missed
     the 0.02 nats/obs target at two of four ATC hours.)"""
     if cmap.n_components < k_max:
         cmap, stats = _pad_components(cmap, stats, k_max)
-    kept, kept_st, _, ll_kept = update_visited(cells, cmap, stats, priors, fit_settings, max_iter=max_iter, tol=tol)
+    frozen = np.zeros(cells.n_cells, bool) if frozen is None else np.asarray(frozen, bool)
+    kept, kept_st, _, ll_kept, lln_kept = update_visited(cells, cmap, stats, priors, fit_settings, max_iter=max_iter,
+                                                         tol=tol, frozen=frozen)
     live = np.asarray(cmap.mask).sum(1)
-    cand = np.flatnonzero(live < cmap.n_components)  # (a full cell's birth start is its own mixture)
+    free = (live < cmap.n_components) & ~frozen  # (a full cell's birth start is its own mixture)
+    if birth_surprise is not None:
+        free &= surprise(ll_kept, lln_kept, stats.count, cells.counts) > birth_surprise
+    cand = np.flatnonzero(free)
     if len(cand) == 0:
         return kept, kept_st
     sub = cells.take(cand)
     fresh = fit_births(sub, priors, fit_settings, key, iters=birth_iter)
+    if birth_gain is not None:
+        n_born = np.minimum(cmap.n_components - live[cand], np.asarray(fresh.mask).sum(1))
+        ok = birth_screen(new_loglik(sub, fresh, priors, fit_settings), lln_kept[cand], n_born,
+                          stats.count[cand] + sub.counts, birth_gain)
+        cand, sub, fresh = cand[ok], sub.take(np.flatnonzero(ok)), fresh.take(np.flatnonzero(ok))
+        if len(cand) == 0:
+            return kept, kept_st
     start, start_st = birth_start(cmap.take(cand), stats.take(cand), fresh, sub.counts)
-    born, born_st, _, ll_born = update_visited(sub, start, start_st, priors, fit_settings,
-                                               max_iter=min(max_iter, birth_max_iter), tol=tol)
+    born, born_st, _, ll_born, _ = update_visited(sub, start, start_st, priors, fit_settings,
+                                                  max_iter=min(max_iter, birth_max_iter), tol=tol)
     count = stats.count[cand] + sub.counts
     win = cand[bic(ll_born, born, count) < bic(ll_kept[cand], kept.take(cand), count)]
     at = np.searchsorted(cand, win)
@@ -372,9 +455,9 @@ def _batch_cells(members, keys, grid) -> RaggedCells:
 
 def update(online: OnlineMap, trajectories, *, decay: float = DEFAULT_DECAY, key: jax.Array | None = None,
            config=None, priors=None, resolution: float | None = None, radius: float | None = None, origin=None,
-           max_iter: int = 50, tol: float | None = None, births: bool = True, birth_iter: int = 10,
-           birth_max_iter: int = 20,
-           progress: bool = False) -> OnlineMap:
+           max_iter: int = 20, tol: float | None = None, births: bool = True, birth_iter: int = 5,
+           birth_max_iter: int = 20, skip_share: float | None = SKIP_SHARE, birth_gain: float | None = BIRTH_GAIN,
+           birth_surprise: float | None = BIRTH_SURPRISE, progress: bool = False) -> OnlineMap:
     """Update a map with a new batch of trajectories from its sufficient statistics (module docstring).
 
     :param online: an :class:`~bayes_cliff.maps.mapstats.OnlineMap` (``bc.fit(..., return_stats=True)``,
@@ -384,15 +467,19 @@ def update(online: OnlineMap, trajectories, *, decay: float = DEFAULT_DECAY, key
     :param key: ``jax.random`` key for the k-means++ start of new cells (required).
     :param config: model configuration ([grid] min_count/min_speed, [priors], [fit]); ``resolution``,
         ``radius``, ``origin``: only to check that the batch is meant for the map's grid.
-    :param max_iter: most stepwise-EM iterations (50: an update need not converge, the next one goes on from
-        it; a cell whose born components keep splitting would otherwise hold every cell for 200); ``tol``:
-        relative change of the objective to stop (default
-        the ``[fit] tol``).
+    :param max_iter: most stepwise-EM iterations (20: an update need not converge, the next one goes on from
+        it; 20 scored as 50 on the ATC hours 9-11 -> 13, in less time); ``tol``: relative change of the objective
+        to stop (default the ``[fit] tol``).
     :param births: let visited cells gain components (:func:`update_with_births`: the cells are also fitted on
         the new samples alone, and per cell BIC keeps the stepwise result with or without the born components).
-        ``birth_iter``: most EM iterations of that fit, before and after its BIC choice (the born components
+        ``birth_iter``: most EM iterations of that fit, before and after its BIC choice (5; the born components
         are refined by the stepwise EM that follows); ``birth_max_iter``: most stepwise iterations from the
-        birth start.
+        birth start; ``birth_gain`` (nats, default 0; None: off): the birth run only in cells that pass
+        :func:`birth_screen`; ``birth_surprise`` (None: off) a cheaper screen before the births fit
+        (:func:`surprise`; it cost 0.002-0.004 nats/obs on hours 9-11 -> 13, so it is off by default).
+    :param skip_share: visited cells whose new moving samples are fewer than this share of their effective count
+        get one E-step and no EM (None, the default: off; 0.2 cost 0.001 nats/obs on 9-11 -> 13 and saved
+        little).
     :returns: the updated :class:`OnlineMap` (the input is not changed).
     """
     from bayes_cliff.maps.fit import resolve
@@ -428,15 +515,17 @@ def update(online: OnlineMap, trajectories, *, decay: float = DEFAULT_DECAY, key
     if len(visit):
         cells = _batch_cells(members, keys[visit], grid)
         old = stats.take(visit)._replace(count=stats.count[visit] - cells.counts)
+        frozen = None if skip_share is None else cells.counts < skip_share * old.count
         if births:
             k_max = int(fset.max_components) if getattr(fset, "select", "fixed") == "bic" else priors.n_components
             new_map, new_stats = update_with_births(cells, cmap.take(visit), old, priors, fset,
                                                     jax.random.fold_in(key, 1), max_iter=max_iter, tol=tol,
                                                     k_max=max(k_max, cmap.n_components), birth_iter=birth_iter,
-                                                    birth_max_iter=birth_max_iter)
+                                                    birth_max_iter=birth_max_iter, frozen=frozen,
+                                                    birth_gain=birth_gain, birth_surprise=birth_surprise)
         else:
-            new_map, new_stats, _, _ = update_visited(cells, cmap.take(visit), old, priors, fset, max_iter=max_iter,
-                                                      tol=tol)
+            new_map, new_stats = update_visited(cells, cmap.take(visit), old, priors, fset, max_iter=max_iter,
+                                                tol=tol, frozen=frozen)[:2]
         if new_map.n_components > cmap.n_components:
             cmap, stats = _pad_components(cmap, stats, new_map.n_components)
         parts[0] = (keys, _put(cmap, visit, new_map), _put_stats(stats, visit, new_stats))

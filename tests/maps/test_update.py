@@ -171,3 +171,84 @@ def test_per_group_stopping_equals_one_long_run(online, halves):
         np.testing.assert_allclose(np.asarray(getattr(one[0], name)), np.asarray(getattr(rounds[0], name)), atol=1e-4)
     np.testing.assert_allclose(one[1].n, rounds[1].n, rtol=1e-4, atol=1e-3)
     np.testing.assert_allclose(one[3], rounds[3], rtol=1e-5)
+
+
+def _visited(online, halves):
+    from bayes_cliff.maps.fit import resolve
+    from bayes_cliff.maps.stream import gather_members
+    from bayes_cliff.maps.update import _batch_cells, _grid_of, map_keys
+
+    grid = _grid_of(online, FIXED, None, None, None)
+    _, priors, fset, _ = resolve(FIXED, priors=None, engine="em")
+    members = gather_members(halves[1].observations(), grid)
+    keys = map_keys(online.map, grid)
+    visit = np.flatnonzero(np.isin(keys, members.cell_keys[members.moving > 0]))
+    cells = _batch_cells(members, keys[visit], grid)
+    return cells, online.map.take(visit), online.stats.scaled(0.8).take(visit), priors, fset
+
+
+def test_bucket_size_does_not_change_the_update(online, halves):
+    """The stepwise EM runs in fixed-size row buckets; cutting the cells into many small buckets (8 rows) or one
+    gives the same iterations, mixtures and log-likelihoods up to float32 summation order."""
+    import dataclasses
+
+    from bayes_cliff.maps.update import update_visited
+
+    cells, cmap, stats, priors, fset = _visited(online, halves)
+    small = dataclasses.replace(fset, bucket_slots=8 * fset.row_length)
+    one = update_visited(cells, cmap, stats, priors, fset, max_iter=12, tol=fset.tol)
+    many = update_visited(cells, cmap, stats, priors, small, max_iter=12, tol=fset.tol)
+    # float32 sums in another shape may move a cell's stopping test by one iteration (1 of 612 cells here)
+    diff = np.abs(one[2] - many[2])
+    assert diff.max() <= 1 and (diff > 0).mean() < 0.01
+    np.testing.assert_allclose(np.asarray(one[0].means), np.asarray(many[0].means), atol=2e-3)
+    np.testing.assert_allclose(one[3], many[3], rtol=1e-4)
+    np.testing.assert_allclose(one[4], many[4], rtol=1e-3)
+
+
+def test_frozen_cells_keep_their_mixture_and_add_one_e_step(online, halves):
+    """A frozen cell (new data tiny against its effective count) keeps its mixture; its statistics gain the new
+    samples' E-step (responsibilities sum to its new count); the other cells are those of an unfrozen run."""
+    from bayes_cliff.maps.update import sort_components, update_visited
+
+    cells, cmap, stats, priors, fset = _visited(online, halves)
+    frozen = np.arange(cells.n_cells) % 2 == 0
+    out = update_visited(cells, cmap, stats, priors, fset, max_iter=12, tol=fset.tol, frozen=frozen)
+    free = update_visited(cells, cmap, stats, priors, fset, max_iter=12, tol=fset.tol)
+    assert np.all(out[2][frozen] == 0) and np.any(out[2][~frozen] > 0)
+    same = sort_components(cmap)[0]
+    np.testing.assert_allclose(np.asarray(out[0].means)[frozen], np.asarray(same.means)[frozen], atol=1e-6)
+    np.testing.assert_allclose(np.asarray(out[0].weights)[frozen], np.asarray(same.weights)[frozen], atol=1e-6)
+    np.testing.assert_allclose(out[1].n.sum(1)[frozen], stats.n.sum(1)[frozen] + cells.counts[frozen], rtol=1e-4)
+    np.testing.assert_allclose(np.asarray(out[0].means)[~frozen], np.asarray(free[0].means)[~frozen], atol=1e-5)
+
+
+def test_birth_screen_by_hand():
+    """ll_fresh − ll_kept − 3·n_born·log N > gain; N = e² (log N = 2); nothing to be born never passes."""
+    from bayes_cliff.maps.update import birth_screen
+
+    n = np.full(4, np.exp(2.0))
+    got = birth_screen([100.0, 10.0, 50.0, 50.0], np.zeros(4), [1, 1, 0, 2], n, 0.0)
+    np.testing.assert_array_equal(got, [True, True, False, True])  # 94, 4, (none), 38
+    np.testing.assert_array_equal(birth_screen([100.0, 10.0, 50.0, 50.0], np.zeros(4), [1, 1, 0, 2], n, 5.0),
+                                  [True, False, False, True])
+
+
+def test_screened_births_still_find_a_new_flow_and_skip_a_known_one():
+    """With the screen on, a batch with an opposite flow still gives the cell a second component; a batch of the
+    flow the cell already has gives no birth run a chance to pass (the cell keeps one component)."""
+    rng = np.random.default_rng(0)
+    start = bc.fit(_flow(rng, 400, 0.0), key=jax.random.key(0), return_stats=True, progress=False, resolution=1.0)
+    a, b = _flow(rng, 200, 0.0), _flow(rng, 200, np.pi)
+    kw = dict(decay=1.0, key=jax.random.key(1), birth_gain=0.0, skip_share=None)
+    born = update(start, {k: np.concatenate([a[k], b[k]]) for k in a}, **kw)
+    assert np.asarray(born.map.mask).sum(1).max() == 2
+    same = update(start, _flow(rng, 400, 0.0), **kw)
+    assert np.asarray(same.map.mask).sum(1).max() == 1
+
+
+def test_surprise_by_hand():
+    """Old part per old sample minus new log-likelihood per sample: (−10 + 4)/5 + 2 = 0.8, (−10 + 2)/5 + 1 = −0.6."""
+    from bayes_cliff.maps.update import surprise
+
+    np.testing.assert_allclose(surprise([-10.0, -10.0], [-4.0, -2.0], [5.0, 5.0], [2, 2]), [0.8, -0.6])
