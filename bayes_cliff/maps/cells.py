@@ -82,7 +82,9 @@ class CellObservations(NamedTuple):
 class RaggedCells(NamedTuple):
     """Per-cell observations stored flat: cell ``c`` owns ``values[offsets[c]:offsets[c + 1]]``.
 
-    Same fields as :class:`CellObservations`, with ``values`` (M, 2) float32 and ``offsets`` (C + 1,) int64.
+    Same fields as :class:`CellObservations`, with ``values`` (M, 2) float32 and ``offsets`` (C + 1,) int64, and
+    ``people``: (C,) int64, distinct people among each cell's moving observations (``None`` where the gathering
+    had no person ids; EM does not use it, the Laplace posterior counts evidence by it).
     """
 
     centres: np.ndarray
@@ -93,6 +95,7 @@ class RaggedCells(NamedTuple):
     motion_ratio: np.ndarray
     resolution: float = 1.0
     radius: float = 1.0
+    people: np.ndarray | None = None
 
     @property
     def n_cells(self) -> int:
@@ -118,6 +121,7 @@ class RaggedCells(NamedTuple):
             counts=counts,
             observation_ratio=self.observation_ratio[index],
             motion_ratio=self.motion_ratio[index],
+            people=None if self.people is None else np.asarray(self.people)[index],
         )
 
     def padded(self, n_max: int | None = None) -> CellObservations:
@@ -173,8 +177,9 @@ def empty_cells(resolution: float = 1.0, radius: float | None = None) -> RaggedC
     )
 
 
-def clean_observations(x, y, heading, speed, *, source: str = "observations"):
-    """Drop unusable rows (counted :class:`DataWarning`); return float64 (x, y, θ in [0, 2π), ρ)."""
+def clean_observations(x, y, heading, speed, *, source: str = "observations", return_keep: bool = False):
+    """Drop unusable rows (counted :class:`DataWarning`); return float64 (x, y, θ in [0, 2π), ρ) (and, with
+    ``return_keep``, the (N,) bool mask of the rows kept)."""
     x, y, heading, speed = (np.asarray(v, np.float64).reshape(-1) for v in (x, y, heading, speed))
     if not (len(x) == len(y) == len(heading) == len(speed)):
         raise SettingsError("x, y, heading and speed must have the same length")
@@ -192,7 +197,7 @@ def clean_observations(x, y, heading, speed, *, source: str = "observations"):
     keep = finite & ~negative & ~out_of_range
     theta = wrap_positive(heading[keep])
     theta = np.where(theta >= TWO_PI, 0.0, theta)
-    return x[keep], y[keep], theta, speed[keep]
+    return (x[keep], y[keep], theta, speed[keep]) + ((keep,) if return_keep else ())
 
 
 def as_ragged(cells, who: str = "this fit") -> RaggedCells:
@@ -294,6 +299,7 @@ def gather_cells(
     origin: tuple[float, float] = (0.0, 0.0),
     max_pairs: int = 4_000_000,
     max_radius_steps: int = 50,
+    person=None,
 ) -> RaggedCells:
     """Gather observations into grid cells (flat layout). See the module docstring for the rules.
 
@@ -303,6 +309,8 @@ def gather_cells(
     :param max_pairs: bounds the temporary (cell, candidate sample) pairs held at once (memory).
     :param max_radius_steps: largest ``radius / resolution`` accepted (the stencil of (2·radius/resolution + 1)²
         bins is held in memory).
+    :param person: optional (N,) person id of each row: the cells then count their distinct people
+        (``RaggedCells.people``); the observations gathered do not depend on it.
     """
     resolution = float(resolution)
     radius = resolution if radius is None else float(radius)
@@ -310,7 +318,12 @@ def gather_cells(
         raise SettingsError(f"resolution and radius must be > 0 m (got {resolution}, {radius})")
     if min_count < 1:
         raise SettingsError(f"min_count must be >= 1 (got {min_count})")
-    x, y, theta, rho = clean_observations(x, y, heading, speed)
+    x, y, theta, rho, kept = clean_observations(x, y, heading, speed, return_keep=True)
+    if person is not None:
+        person = np.asarray(person).reshape(-1)
+        if len(person) != len(kept):
+            raise SettingsError(f"person has {len(person)} ids for {len(kept)} observations")
+        person = np.unique(person[kept], return_inverse=True)[1].reshape(-1)
     if len(x) == 0:
         return empty_cells(resolution, radius)
 
@@ -331,6 +344,7 @@ def gather_cells(
     centres = np.stack([origin[0] + (ci + b.i0) * resolution, origin[1] + (cj + b.j0) * resolution], -1)
     values = np.stack([theta[sample], rho[sample]], -1).astype(np.float32)
     values[:, 0] = np.where(values[:, 0] >= np.float32(TWO_PI), np.float32(0.0), values[:, 0])
+    people = None if person is None else count_people(counts, person[sample])
     return RaggedCells(
         centres=centres,
         values=values,
@@ -340,7 +354,23 @@ def gather_cells(
         motion_ratio=(counts / n_all).astype(np.float32),
         resolution=resolution,
         radius=radius,
+        people=people,
     )
+
+
+def count_people(counts, person) -> np.ndarray:
+    """(C,) int64 distinct ids per cell, from each cell's ``counts`` (C,) and the flat ids ``person`` (M,) of its
+    observations, grouped by cell (the :class:`RaggedCells` layout)."""
+    counts = np.asarray(counts, np.int64)
+    cell = np.repeat(np.arange(len(counts)), counts)
+    person = np.asarray(person).reshape(-1)
+    if len(person) != len(cell):
+        raise SettingsError(f"count_people: {len(person)} ids for {len(cell)} observations")
+    if len(cell) == 0:
+        return np.zeros(len(counts), np.int64)
+    _, ids = np.unique(person, return_inverse=True)
+    pairs = np.unique(cell * np.int64(ids.max() + 1) + ids.reshape(-1))
+    return np.bincount(pairs // np.int64(ids.max() + 1), minlength=len(counts)).astype(np.int64)
 
 
 def grid_observations(

@@ -112,9 +112,10 @@ def _check_values(s: Settings, source: str) -> None:
 def cells_of(trajectories, grid: GridSettings) -> RaggedCells:
     """Gather a :class:`~bayes_cliff.data.trajectories.Trajectories`' observations into cells."""
     obs = trajectories.observations() if hasattr(trajectories, "observations") else trajectories
-    return gather_cells(
+    person = trajectories.frame["person_id"].to_numpy() if hasattr(trajectories, "frame") else obs.get("person_id")
+    return gather_cells(  # person ids: the cells count their people (RaggedCells.people, for the Laplace posterior)
         obs["x"], obs["y"], obs["heading"], obs["speed"], resolution=grid.resolution, radius=grid.radius,
-        min_count=grid.min_count, min_speed=grid.min_speed, origin=(grid.origin_x, grid.origin_y),
+        min_count=grid.min_count, min_speed=grid.min_speed, origin=(grid.origin_x, grid.origin_y), person=person,
     )
 
 

@@ -22,6 +22,12 @@ keeps its point estimate in every draw (``LaplaceInfo.n_point_cells``); a draw w
 
 Compared with NUTS on the same cells (``bayes-cliff diagnose``), mean field SVI was 7–18× too narrow in heading;
 this per-cell full-rank normal includes the correlations between weights, means and covariances.
+
+Evidence is counted by people (``per_person``, :func:`effective_counts`): a cell's rows come from few people, so
+its likelihood is raised to s = n_eff / n (n_eff = min(n, per_person · people)) in the precision, and by
+default each component's (μ, Σ) is drawn from its conditionally conjugate power posterior with n_eff,k =
+s · w_k N_c (:func:`conjugate_draws`): few people leave Σ near the prior's spread. ``empty_slots`` adds the
+slots the point map left empty with their posterior weight and prior (:func:`empty_slot_draws`).
 """
 
 from __future__ import annotations
@@ -48,6 +54,9 @@ _LOG_2PI = float(np.log(2 * np.pi))
 N_COORD = 6
 #: smallest speed [m/s] a draw may have
 MIN_SPEED_DRAW = 1e-3
+#: effective independent observations per person in a cell (chosen on a validation split of the ATC ``_train``
+#: people, docs/bayesian-maps.md)
+PER_PERSON = 1.0
 
 
 class LaplaceInfo(NamedTuple):
@@ -172,8 +181,9 @@ class _Rows(NamedTuple):
 
 
 def _log_density(u, theta_ref, active, rows: _Rows, priors, *, hessian: bool, chunk: int, windings: int,
-                 bar=None):
-    """Per cell log q(u) (C,), and with ``hessian`` its gradient (C, 6K) and Hessian (C, 6K, 6K) (numpy)."""
+                 bar=None, scale=None):
+    """Per cell log q(u) (C,), and with ``hessian`` its gradient (C, 6K) and Hessian (C, 6K, 6K) (numpy).
+    ``scale`` (C,): the power s_c of each cell's likelihood (the tempered posterior p(θ) p(x | θ)^s_c)."""
     n_cells, k = active.shape
     e = N_COORD * k
     out = _prior_terms(u, theta_ref, active, priors=priors, hessian=hessian)
@@ -191,12 +201,13 @@ def _log_density(u, theta_ref, active, rows: _Rows, priors, *, hessian: bool, ch
                           windings=windings, hessian=hessian)
         c_real = rows.row_cell[real]
         m = len(real)
+        sc = np.ones(m) if scale is None else np.asarray(scale, np.float64)[c_real]
         if hessian:
-            np.add.at(lp, c_real, np.asarray(res[0], np.float64)[:m])
-            np.add.at(g, c_real, np.asarray(res[1], np.float64)[:m])
-            np.add.at(h, c_real, np.asarray(res[2], np.float64)[:m].reshape(m, e, e))
+            np.add.at(lp, c_real, sc * np.asarray(res[0], np.float64)[:m])
+            np.add.at(g, c_real, sc[:, None] * np.asarray(res[1], np.float64)[:m])
+            np.add.at(h, c_real, sc[:, None, None] * np.asarray(res[2], np.float64)[:m].reshape(m, e, e))
         else:
-            np.add.at(lp, c_real, np.asarray(res, np.float64)[:m])
+            np.add.at(lp, c_real, sc * np.asarray(res, np.float64)[:m])
         if bar is not None:
             bar.update(m)
     return (lp, g, h) if hessian else lp
@@ -215,7 +226,8 @@ def _precision(h, free, min_precision: float):
     return np.maximum(vals, min_precision), vecs, low, bad
 
 
-def _newton(u, theta_ref, active, free, rows, priors, *, steps, chunk, windings, min_precision, progress):
+def _newton(u, theta_ref, active, free, rows, priors, *, steps, chunk, windings, min_precision, progress,
+            scale=None):
     """Damped Newton steps to the mode of log q; returns (u, log q gain, (eigenvalues, eigenvectors, low, bad))."""
     n_cells = active.shape[0]
     f = np.asarray(free).reshape(n_cells, -1)
@@ -224,7 +236,7 @@ def _newton(u, theta_ref, active, free, rows, priors, *, steps, chunk, windings,
     with tqdm(total=total, desc="Laplace", unit="row", disable=not progress, leave=False) as bar:
         for it in range(steps + 1):
             lp, g, h = _log_density(u, theta_ref, active, rows, priors, hessian=True, chunk=chunk,
-                                    windings=windings, bar=bar)
+                                    windings=windings, bar=bar, scale=scale)
             vals, vecs, low, bad = _precision(h, np.asarray(free), min_precision)
             if it == steps:
                 return u, float(gain.sum()), (vals, vecs, low, bad)
@@ -235,7 +247,7 @@ def _newton(u, theta_ref, active, free, rows, priors, *, steps, chunk, windings,
             for t in (1.0, 0.5, 0.25):
                 trial = np.asarray(u) + t * step
                 lt = _log_density(jnp.asarray(trial, jnp.float32), theta_ref, active, rows, priors, hessian=False,
-                                  chunk=chunk, windings=windings)
+                                  chunk=chunk, windings=windings, scale=scale)
                 better = np.isfinite(lt) & (lt > best_lp)
                 best = np.where(better[:, None, None], trial, best)
                 best_lp = np.where(better, lt, best_lp)
@@ -283,10 +295,101 @@ def _draws(u, theta_ref, active, decomposition, key, num_draws: int, n_k=None, c
     return w, means, cov, int(clipped.sum())
 
 
+def effective_counts(cells, per_person: float | None):
+    """(n_eff (C,), s (C,)): each cell's evidence counted by its people, n_eff = min(n, per_person · people),
+    and the likelihood power s = n_eff / n (1 where ``per_person`` is None or the cells carry no people count)."""
+    n = np.asarray(cells.counts, np.float64)
+    people = getattr(cells, "people", None)
+    if per_person is None or people is None:
+        return n, np.ones_like(n)
+    if not per_person > 0:
+        raise SettingsError(f"per_person must be > 0 observations per person (got {per_person})")
+    n_eff = np.minimum(n, float(per_person) * np.maximum(np.asarray(people, np.float64), 1.0))
+    return n_eff, n_eff / np.maximum(n, 1.0)
+
+
+def _wishart_tril(key, df, shape):
+    """Bartlett factors B (*shape, 2, 2) of a Wishart(df, I) in 2-D: B Bᵀ ~ W(df, I); ``df`` (*shape) > 1."""
+    k1, k2, k3 = jax.random.split(key, 3)
+    df = jnp.asarray(df, jnp.float32)
+    c1 = 2.0 * jax.random.gamma(k1, df / 2.0, shape)
+    c2 = 2.0 * jax.random.gamma(k2, (df - 1.0) / 2.0, shape)
+    z = jax.random.normal(k3, shape)
+    b = np.zeros((*shape, 2, 2))
+    b[..., 0, 0], b[..., 1, 1], b[..., 1, 0] = np.sqrt(np.asarray(c1)), np.sqrt(np.asarray(c2)), np.asarray(z)
+    return b
+
+
+def conjugate_draws(means, covs, n_k, s, priors: Priors, key, num_draws: int):
+    """(means (D, C, K, 2), covs (D, C, K, 2, 2)) of each component's conditionally conjugate power posterior.
+
+    A component of EM's MAP with n_k = w_k N_c observations has scatter S = (ν + 3 + n_k) Σ̂ − Ψ (the inverse
+    of EM's M-step). Its likelihood raised to the power s (n_eff = s n_k effective observations) gives, at fixed
+    responsibilities, Σ ~ IW(ν + n_eff − 1, Λ) with Λ = Ψ + s S (flat μ integrated out) and μ | Σ normal with
+    precision n_eff Σ⁻¹ + diag(0, 1/speed_sd²) (the speed prior). With s = 1 the μ marginal is the Student t of
+    :func:`t_scale`; with few people Σ returns to the prior's spread. ``means``/``covs`` (C, K, ...), ``s`` (C,).
+    """
+    nu, psi = float(priors.cov_df), np.asarray(priors.psi(), np.float64)
+    n_k = np.maximum(np.asarray(n_k, np.float64), 1e-3)
+    s = np.asarray(s, np.float64)[:, None]
+    n_eff = s * n_k
+    lam = (1.0 - s)[..., None, None] * psi + (s * (nu + 3.0 + n_k))[..., None, None] * np.asarray(covs, np.float64)
+    lam = 0.5 * (lam + np.swapaxes(lam, -1, -2))
+    k_w, k_z = jax.random.split(key)
+    shape = (num_draws, *n_k.shape)
+    # Σ⁻¹ = A B Bᵀ Aᵀ ~ W(df, Λ⁻¹), A = chol(Λ⁻¹)
+    a = np.linalg.cholesky(np.linalg.inv(lam))
+    ab = np.einsum("ckij,dckjl->dckil", a, _wishart_tril(k_w, np.broadcast_to(nu + n_eff - 1.0, shape), shape))
+    prec = ab @ np.swapaxes(ab, -1, -2)
+    cov = np.linalg.inv(prec)
+    lam_speed = 1.0 / priors.speed_sd**2
+    post_prec = n_eff[None, ..., None, None] * prec + np.diag([0.0, lam_speed])
+    mu_hat = np.asarray(means, np.float64)
+    rhs = np.einsum("dckij,ckj->dcki", n_eff[None, ..., None, None] * prec, mu_hat)
+    rhs[..., 1] += lam_speed * priors.speed_mean
+    centre = np.linalg.solve(post_prec, rhs[..., None])[..., 0]
+    z = np.asarray(jax.random.normal(k_z, (*shape, 2)), np.float64)
+    lc = np.linalg.cholesky(post_prec)  # μ = centre + L⁻ᵀ z has covariance post_prec⁻¹
+    dev = np.linalg.solve(np.swapaxes(lc, -1, -2), z[..., None])[..., 0]
+    return centre + dev, cov
+
+
+def empty_slot_draws(w, act, n_eff, priors: Priors, key):
+    """The model's unused slots in the posterior: (weights (D, C, K), means (D, C, K, 2), covs (D, C, K, 2, 2),
+    which slots (C, K) were empty).
+
+    Under the Dirichlet(α) over a cell's K slots, the K − K_c slots the point map left empty keep posterior weight
+    (Dirichlet(n_eff + K_c α, α, …, α) between the used slots as a block and each empty slot) and their
+    parameters' prior: μθ ~ U[0, 2π), μρ ~ N(speed_mean, speed_sd) truncated to > 0, Σ ~ IW(ν, Ψ). So a cell seen
+    by few people keeps mass ≈ (K − K_c) α / (n_eff + K α) for flows nobody in it showed. ``w`` (D, C, K): the used
+    slots' weight draws; ``act`` (C, K); ``n_eff`` (C,)."""
+    w = np.asarray(w, np.float64)
+    d, c, k = w.shape
+    act = np.asarray(act, bool)
+    empty = ~act
+    alpha = float(priors.dirichlet_alpha)
+    ks = jax.random.split(key, 6)
+    block = np.asarray(jax.random.gamma(ks[0], jnp.asarray(n_eff + act.sum(1) * alpha, jnp.float32), (d, c)),
+                       np.float64)
+    g = np.asarray(jax.random.gamma(ks[1], alpha, (d, c, k)), np.float64) * empty[None]
+    total = np.maximum(block + g.sum(-1), 1e-30)
+    w_new = np.where(act[None], w * (block / total)[..., None], g / total[..., None])
+    theta = np.asarray(jax.random.uniform(ks[2], (d, c, k), maxval=2 * np.pi), np.float64)
+    low = -priors.speed_mean / priors.speed_sd
+    rho = priors.speed_mean + priors.speed_sd * np.asarray(jax.random.truncated_normal(ks[3], low, np.inf, (d, c, k)),
+                                                           np.float64)
+    psi = np.asarray(priors.psi(), np.float64)
+    a = np.linalg.cholesky(np.linalg.inv(psi))
+    ab = np.einsum("ij,dckjl->dckil", a, _wishart_tril(ks[4], np.full((d, c, k), priors.cov_df), (d, c, k)))
+    cov = np.linalg.inv(ab @ np.swapaxes(ab, -1, -2))
+    return w_new, np.stack([theta, np.maximum(rho, MIN_SPEED_DRAW)], -1), cov, empty
+
+
 def fit_laplace(cells, init: CliffMap, priors: Priors | None = None, key: jax.Array | None = None, *,
                 num_draws: int = 100, newton_steps: int = 0, min_precision: float = 1.0, windings: int = 2,
-                student_t: bool = True, row_length: int = 64, chunk: int = 256, progress: bool = True,
-                return_info: bool = False):
+                student_t: bool = True, per_person: float | None = PER_PERSON, covariance: str = "conjugate",
+                empty_slots: bool = False,
+                row_length: int = 64, chunk: int = 256, progress: bool = True, return_info: bool = False):
     """Posterior CLiFF map (``num_draws`` draws) by a per-cell Laplace approximation at the MAP (module docstring).
 
     :param cells: ``CellObservations`` / ``RaggedCells``, one per location of ``init``, in the same order.
@@ -299,6 +402,17 @@ def fit_laplace(cells, init: CliffMap, priors: Priors | None = None, key: jax.Ar
     :param student_t: draw the component means from the Student t that integrates the covariance out
         (:func:`t_scale`; exact for one conjugate component at EM's joint MAP, i.e. with ``newton_steps=0``)
         instead of the normal (too narrow for components of a few observations).
+    :param per_person: count a cell's evidence by its people: n_eff = min(n, per_person · people) effective
+        observations (:func:`effective_counts`; needs ``cells.people``, e.g. from ``cells_of``), the likelihood
+        raised to s = n_eff / n in the precision, the t widening and the covariance's degrees of freedom. None:
+        every observation independent.
+    :param covariance: ``"conjugate"``: each component's (μ, Σ) drawn from its conditionally conjugate power
+        posterior (:func:`conjugate_draws`), the weights from the Laplace normal; ``"laplace"``: all from the
+        Laplace normal (μ widened by :func:`t_scale`).
+    :param empty_slots: also draw the slots the point map left empty, with their posterior weight and their
+        prior (:func:`empty_slot_draws`): every slot is then in the mask (better held-out coverage where few
+        people were seen; off by default because posterior-mean maps, plots and ``diagnose`` read the mask as the
+        point map's components).
     :param chunk: rows of ``row_length`` observations per compiled Hessian call (memory ∝ chunk · (6K)²).
     """
     if key is None:
@@ -315,12 +429,33 @@ def fit_laplace(cells, init: CliffMap, priors: Priors | None = None, key: jax.Ar
     u, theta_ref, active, free = to_unconstrained(point)
     packed = pack_rows(cells, int(row_length))
     rows = _Rows(packed.values, packed.mask, packed.row_cell)
+    if covariance not in ("conjugate", "laplace"):
+        raise SettingsError(f"covariance must be 'conjugate' or 'laplace' (got {covariance!r})")
+    _, scale = effective_counts(cells, per_person)
     u, gain, dec = _newton(u, theta_ref, active, free, rows, priors, steps=int(newton_steps), chunk=int(chunk),
-                           windings=int(windings), min_precision=float(min_precision), progress=progress)
+                           windings=int(windings), min_precision=float(min_precision), progress=progress,
+                           scale=scale)
     n_k = np.asarray(point.weights, np.float64) * np.asarray(cells.counts, np.float64)[:, None]
-    w, means, covs, n_clip = _draws(u, theta_ref, active, dec, key, int(num_draws),
-                                    n_k if student_t else None, float(priors.cov_df))
+    k_draw, k_conj, k_empty = jax.random.split(key, 3)
+    w, means, covs, n_clip = _draws(u, theta_ref, active, dec, k_draw, int(num_draws),
+                                    n_k * scale[:, None] if student_t else None, float(priors.cov_df))
+    if covariance == "conjugate":
+        act0 = np.asarray(active)
+        _, mt_u, mr_u, cov_u = (np.asarray(a, np.float64) for a in from_unconstrained(u, theta_ref, active))
+        c_hat, _ = repair_covariances(np.where(act0[..., None, None], cov_u, np.eye(2)), floor=COV_FLOOR)
+        m_hat = np.where(act0[..., None], np.stack([mt_u, mr_u], -1), [0.0, priors.speed_mean])  # at u (Newton)
+        mc, covs = conjugate_draws(m_hat, c_hat, np.where(act0, n_k, 1.0), scale, priors, k_conj, int(num_draws))
+        means = np.stack([np.asarray(wrap_positive(mc[..., 0]), np.float64), mc[..., 1]], -1)
+        means[..., 0] = np.where(means[..., 0] >= 2 * np.pi, 0.0, means[..., 0])
+        n_clip = int((np.asarray(active)[None] & (means[..., 1] < MIN_SPEED_DRAW)).sum())
+        means[..., 1] = np.maximum(means[..., 1], MIN_SPEED_DRAW)
     act = np.broadcast_to(np.asarray(active), w.shape)
+    if empty_slots and not np.asarray(active).all():
+        n_eff, _ = effective_counts(cells, per_person)
+        w, m_e, c_e, empty = empty_slot_draws(w, active, n_eff, priors, k_empty)
+        means = np.where(empty[None, ..., None], m_e, means)
+        covs = np.where(empty[None, ..., None, None], c_e, covs)
+        act = np.broadcast_to(np.asarray(active) | empty, w.shape)
     covs, _ = repair_covariances(covs, act)
     info = LaplaceInfo(cells.n_cells, int(newton_steps), int(dec[2].sum()), int(dec[3].sum()), n_clip, gain,
                        time.perf_counter() - t0)

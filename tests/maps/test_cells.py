@@ -167,3 +167,29 @@ def test_pack_rows_and_buckets(sample):
     np.testing.assert_array_equal(np.concatenate(groups), np.arange(ragged.n_cells))
     for g in groups:
         assert packed.n_rows[g].sum() <= 32 or len(g) == 1
+
+
+def test_people_are_counted_per_cell_and_leave_the_observations_alone(sample):
+    """Person ids: each cell counts its distinct people among its moving observations (a brute-force count), the
+    gathered observations are those without ids, and ``take`` keeps the counts."""
+    x, y, heading, speed = sample
+    person = np.random.default_rng(5).integers(0, 300, len(x)) * 7 + 1000  # arbitrary, non-contiguous ids
+    plain = gather_cells(*sample, resolution=1.0, min_count=5)
+    cells = gather_cells(*sample, resolution=1.0, min_count=5, person=person)
+    assert plain.people is None
+    np.testing.assert_array_equal(cells.values, plain.values)
+    np.testing.assert_array_equal(cells.counts, plain.counts)
+    for i, (cx, cy) in enumerate(cells.centres):
+        inside = ((x - cx) ** 2 + (y - cy) ** 2 <= 1.0) & (speed >= 0.05)
+        assert cells.people[i] == len(np.unique(person[inside]))
+    sub = cells.take([3, 0])
+    assert sub.people.tolist() == [cells.people[3], cells.people[0]]
+    with pytest.raises(SettingsError):
+        gather_cells(*sample, resolution=1.0, person=person[:-1])
+
+
+def test_count_people_by_hand():
+    from bayes_cliff.maps.cells import count_people
+
+    # cell 0: ids 5, 5, 9 -> 2 people; cell 1: 9 -> 1; cell 2: none
+    assert count_people([3, 1, 0], np.array([5, 5, 9, 9])).tolist() == [2, 1, 0]

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from bayes_cliff.maps.cells import RaggedCells
-from bayes_cliff.maps.laplace import fit_laplace, from_unconstrained, to_unconstrained
+from bayes_cliff.maps.laplace import effective_counts, fit_laplace, from_unconstrained, to_unconstrained
 from bayes_cliff.maps.posterior import centre_angles
 from tests.maps.conftest import PRIORS
 
@@ -93,7 +93,84 @@ def test_student_t_matches_the_exact_marginal_of_a_sparse_component():
     lam = np.asarray(priors.psi()) + (x - x.mean(0)).T @ (x - x.mean(0))
     exact = np.sqrt(np.diag(lam) / (n * (nu + n - 5)))
     for student_t, factor in ((True, 1.0), (False, np.sqrt((nu + n - 5) / (nu + n + 3)))):
-        post = fit_laplace(cells, em, priors, jax.random.key(2), num_draws=6000, student_t=student_t, progress=False)
+        post = fit_laplace(cells, em, priors, jax.random.key(2), num_draws=6000, student_t=student_t,
+                           covariance="laplace", progress=False)
         sd = np.array([centre_angles(np.asarray(post.means[:, 0, 0, 0]), (0,)).std(),
                        np.asarray(post.means[:, 0, 0, 1]).std()])
         np.testing.assert_allclose(sd, factor * exact, rtol=0.1)
+
+
+def _two_people(copies: int = 1):
+    """One cell, 2 people × 10 rows (each person a straight path: headings and speeds close within a person),
+    each row repeated ``copies`` times; ``people`` = 2."""
+    rng = np.random.default_rng(4)
+    x = np.concatenate([np.c_[1.0 + 0.05 * rng.standard_normal(10), 1.2 + 0.05 * rng.standard_normal(10)],
+                        np.c_[1.6 + 0.05 * rng.standard_normal(10), 1.0 + 0.05 * rng.standard_normal(10)]])
+    x = np.repeat(x, copies, axis=0)
+    return RaggedCells(centres=np.zeros((1, 2)), values=x.astype(np.float32), offsets=np.array([0, len(x)]),
+                       counts=np.array([len(x)]), observation_ratio=np.ones(1), motion_ratio=np.ones(1),
+                       resolution=1.0, radius=1.0, people=np.array([2]))
+
+
+def test_effective_counts_count_people_not_rows():
+    cells = _two_people()
+    n_eff, s = effective_counts(cells, 1.0)
+    assert n_eff.tolist() == [2.0] and s.tolist() == [0.1]
+    assert effective_counts(cells, 0.5)[0].tolist() == [1.0]
+    assert effective_counts(cells, None)[0].tolist() == [20.0]  # independent rows
+    assert effective_counts(cells._replace(people=None), 1.0)[0].tolist() == [20.0]  # no people count: rows
+
+
+@pytest.mark.filterwarnings("ignore:Laplace.*clipped")  # a t with few degrees of freedom: a few μρ draws <= 0
+def test_two_people_widen_like_two_observations_and_duplicates_change_nothing():
+    """2 people × 10 rows with per_person = 1: μ's marginal is the t of n_eff = 2 observations with scatter
+    S·(2/20) (Σ ~ IW(ν + n_eff − 1, Ψ + s S), covariance Λ/(n_eff(ν + n_eff − 4))), not that of 20; repeating
+    every row (people unchanged) leaves the posterior draws unchanged."""
+    priors = dataclasses.replace(PRIORS, n_components=1, speed_sd=100.0)  # μρ prior ≈ flat, like μθ's
+    from bayes_cliff.maps.em import fit_em
+
+    draws = []
+    for copies in (1, 3):
+        cells = _two_people(copies)
+        em = fit_em(cells, priors, jax.random.key(0), progress=False)
+        post = fit_laplace(cells, em, priors, jax.random.key(2), num_draws=6000, per_person=1.0, progress=False)
+        draws.append((centre_angles(np.asarray(post.means[:, 0, 0, 0]), (0,)), np.asarray(post.means[:, 0, 0, 1]),
+                      np.asarray(post.covs[:, 0, 0])))
+    for a, b in zip(draws[0], draws[1], strict=True):
+        np.testing.assert_allclose(a, b, rtol=2e-3, atol=2e-4)
+    x = _two_people().values.astype(np.float64)
+    scatter = (x - x.mean(0)).T @ (x - x.mean(0))
+    nu, n_eff = priors.cov_df, 2.0
+    lam = np.asarray(priors.psi()) + scatter * n_eff / len(x)
+    exact = np.sqrt(np.diag(lam) / (n_eff * (nu + n_eff - 4)))
+    sd = np.array([draws[0][0].std(), draws[0][1].std()])
+    np.testing.assert_allclose(sd, exact, rtol=0.1)
+    as_if_20 = np.sqrt(np.diag(np.asarray(priors.psi()) + scatter) / (20 * (nu + 20 - 4)))
+    assert (sd > 2.5 * as_if_20).all()
+    # the covariance's posterior is back near the prior's spread: E[Σ] = Λ/(ν + n_eff − 4)
+    np.testing.assert_allclose(np.mean(draws[0][2], 0).diagonal(), np.diag(lam) / (nu + n_eff - 4), rtol=0.15)
+
+
+@pytest.mark.slow
+def test_empty_slots_keep_the_prior_mass_that_few_people_leave():
+    """Empty slots: posterior weight ≈ (K − K_c) α / (n_eff + K α), prior headings (uniform), finite draws."""
+    priors = dataclasses.replace(PRIORS, n_components=3, speed_sd=100.0)
+    from bayes_cliff.maps.em import fit_em
+
+    cells = _two_people()
+    em = fit_em(cells, dataclasses.replace(priors, n_components=1), jax.random.key(0), progress=False)
+    em = dataclasses.replace(em, weights=jnp.pad(em.weights, ((0, 0), (0, 2))),
+                             means=jnp.pad(em.means, ((0, 0), (0, 2), (0, 0))),
+                             covs=jnp.concatenate([em.covs, jnp.tile(jnp.eye(2), (1, 2, 1, 1))], 1),
+                             mask=jnp.pad(em.mask, ((0, 0), (0, 2))))
+    post = fit_laplace(cells, em, priors, jax.random.key(3), num_draws=4000, per_person=1.0, empty_slots=True,
+                       progress=False)
+    assert np.asarray(post.mask).all()
+    w = np.asarray(post.weights)
+    want = 2 * priors.dirichlet_alpha / (2.0 + 3 * priors.dirichlet_alpha)  # n_eff = 2 people
+    assert w[:, 0, 1:].sum(-1).mean() == pytest.approx(want, rel=0.05)
+    np.testing.assert_allclose(w.sum(-1), 1.0, rtol=1e-5)
+    th = np.asarray(post.means[:, 0, 1, 0])
+    assert abs(np.mean(np.exp(1j * th))) < 0.05  # uniform on the circle
+    for a in (post.weights, post.means, post.covs):
+        assert np.isfinite(np.asarray(a)).all()
