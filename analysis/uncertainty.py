@@ -137,6 +137,16 @@ def pick_nuts_cells(cmap, k: int) -> np.ndarray:
     return np.asarray(sorted(chosen[:k]))
 
 
+def numeric_frame(columns, text: tuple[str, ...] = ()) -> pd.DataFrame:
+    """A frame from a JSON-cached table: every column but ``text`` numeric (the cache writes NaN as ``"nan"``, e.g.
+    NUTS's R-hat of a slot the map leaves empty), so that a rerun from the cache aggregates like the first run."""
+    frame = pd.DataFrame(columns)
+    for c in frame.columns:
+        if c not in text:
+            frame[c] = pd.to_numeric(frame[c], errors="coerce")
+    return frame
+
+
 def nuts_diagnostics(ctx: Context, n: int, repetition: int, post) -> tuple[pd.DataFrame, pd.DataFrame]:
     """R-hat / ESS of NUTS on a handful of cells, and NUTS vs SVI posterior sd of the component means; cached."""
     from bayes_cliff.maps import nuts
@@ -171,8 +181,8 @@ def nuts_diagnostics(ctx: Context, n: int, repetition: int, post) -> tuple[pd.Da
         return {"summary": table.to_dict(orient="list"), "compare": rows}
 
     res = ctx.cache.get(f"nuts-N{n}-r{repetition}", settings, compute, kind="json")
-    summary = pd.DataFrame(res["summary"])
-    compare = pd.DataFrame(res["compare"])
+    summary = numeric_frame(res["summary"], text=("parameter",))
+    compare = numeric_frame(res["compare"])
     if len(compare):
         circ = circular_summary(post).set_index(["cell", "component"])
         key = list(zip(compare["cell"], compare["component"], strict=True))

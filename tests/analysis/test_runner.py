@@ -222,3 +222,16 @@ def test_tiny_stage_end_to_end_on_synthetic(tiny_synthetic_run):
     assert (out / "figures" / "map_kl.pdf").read_bytes().startswith(b"%PDF")
     text = first.report.read_text()
     assert "synthetic" in text and "![" in text
+
+
+def test_a_json_cached_table_with_nan_reads_back_numeric(tmp_path):
+    from analysis.uncertainty import numeric_frame
+
+    cache = Cache(tmp_path)
+    table = {"parameter": ["mu_theta[0]", "mu_theta[1]"], "r_hat": [1.002, float("nan")], "ess_bulk": [512.0, None]}
+    cache.get("t", {"a": 1}, lambda: table, kind="json")
+    again = cache.get("t", {"a": 1}, lambda: pytest.fail("recomputed"), kind="json")  # from disk: NaN is "nan"
+    frame = numeric_frame(again, text=("parameter",))
+    assert frame["r_hat"].dtype == float and frame["ess_bulk"].dtype == float
+    assert frame["r_hat"].max() == 1.002 and frame["r_hat"].isna().sum() == 1 and frame["ess_bulk"].isna().sum() == 1
+    assert list(frame["parameter"]) == table["parameter"]
