@@ -678,6 +678,79 @@ def _portable(value, **kw):
     return value
 
 
+def _data_lines(data_info: Mapping[str, Any]) -> list[str]:
+    """The report's data section."""
+    lines = ["## Data", ""]
+    if data_info.get("synthetic"):
+        lines += ["> **The real data were not found; every number below comes from the built-in synthetic scene "
+                  "(`bayes_cliff.data.synthetic.simulate`), not from ATC.** "
+                  f"Looked for: `{data_info.get('looked_for')}`.",
+                  ""]
+    for key, value in data_info.items():
+        if key in ("synthetic", "looked_for", "notes"):
+            continue
+        lines.append(f"- {key.replace('_', ' ')}: {value}")
+    for note in data_info.get("notes", []):
+        lines.append(f"- {note}")
+    lines.append("")
+    return lines
+
+
+def _stage_time_lines(records: list[StageRecord], history: pd.DataFrame, load_s: float) -> list[str]:
+    """The report's stage and wall-time section (and the history of runs into the folder)."""
+    lines = ["## Stages and wall time", ""]
+    rec = pd.DataFrame([dataclasses.asdict(r) for r in records], columns=["name", "wall_s", "hits", "misses",
+                                                                           "reused_s", "status", "error"])
+    if len(rec):
+        rec = rec.rename(columns={"name": "stage", "wall_s": "wall time [s]", "hits": "cached results reused",
+                                  "misses": "results computed", "reused_s": "compute time of the reused [s]"})
+        lines += [markdown_table(rec, floatfmt=".1f"), ""]
+    lines += [f"Data loading took {load_s:.1f} s. Wall times are on this machine (2 cores shared with other jobs, "
+              "so under load). A stage whose results were cached only reloads them; the last column is what "
+              "those results cost when they were computed (0 where an older cache did not record it).", ""]
+    if len(history) > 1:
+        lines += ["Runs into this folder (newest last):", "", markdown_table(history, floatfmt=".1f"), ""]
+    return lines
+
+
+def _stage_lines(records: list[StageRecord], results: Mapping[str, StageResult]) -> list[str]:
+    """One section per stage: its text, figures and tables (long tables linked, not inlined)."""
+    lines: list[str] = []
+    for name in [r.name for r in records]:
+        result = results.get(name)
+        if result is None:
+            continue
+        lines += [f"## {result.title}", ""]
+        if result.text:
+            lines += [result.text.strip(), ""]
+        for path, caption in result.figures:
+            lines += [f"![{caption}]({path})", "", f"*{caption}*", ""]
+        linked = []
+        for tname, table in result.tables.items():
+            if (result.inline is not None and tname not in result.inline) or len(table) > 60:
+                linked.append(f"[{tname}](tables/{tname}.csv) ({len(table)} rows)")
+                continue
+            lines += [f"**Table `{tname}`** ([csv](tables/{tname}.csv))", "", markdown_table(table), ""]
+        if linked:
+            lines += ["More tables: " + ", ".join(linked) + ".", ""]
+    return lines
+
+
+def _settings_lines(settings: PaperSettings) -> list[str]:
+    """The report's settings, versions and caching sections."""
+    lines = ["## Settings", "", "| setting | value |", "| --- | --- |"]
+    for key, value in settings.to_dict().items():
+        lines.append(f"| {key} | `{json.dumps(value)}` |")
+    lines += ["", "## Versions", "", "| library | version |", "| --- | --- |"]
+    for key, value in versions().items():
+        lines.append(f"| {key} | {value} |")
+    lines += ["", "## Caching", "",
+              "Intermediate results are cached under `cache/` (one file per result, named by a hash of the settings "
+              "it depends on); rerunning the same command reuses them, a changed setting recomputes what it "
+              "affects. Delete `cache/` (or pass `--no-cache`) to recompute everything.", ""]
+    return lines
+
+
 def write_report(out: str | Path, settings: PaperSettings, data_info: Mapping[str, Any],
                  records: list[StageRecord], results: Mapping[str, StageResult], *, total_s: float,
                  load_s: float = 0.0, command: str = "", data_root: str | Path | None = None) -> Path:
@@ -714,71 +787,16 @@ def write_report(out: str | Path, settings: PaperSettings, data_info: Mapping[st
     if failed:
         lines += ["> **Incomplete run:** " + "; ".join(f"stage `{r.name}` failed ({r.error})" for r in failed), ""]
 
-    # data
-    lines += ["## Data", ""]
-    if data_info.get("synthetic"):
-        lines += ["> **The real data were not found; every number below comes from the built-in synthetic scene "
-                  "(`bayes_cliff.data.synthetic.simulate`), not from ATC.** "
-                  f"Looked for: `{data_info.get('looked_for')}`.",
-                  ""]
-    for key, value in data_info.items():
-        if key in ("synthetic", "looked_for", "notes"):
-            continue
-        lines.append(f"- {key.replace('_', ' ')}: {value}")
-    for note in data_info.get("notes", []):
-        lines.append(f"- {note}")
-    lines.append("")
-
+    lines += _data_lines(data_info)
     # claims
     claims = [c for r in results.values() for c in r.claims]
     if claims:
         lines += ["## The paper's claims next to this run", ""]
         lines += [markdown_table(pd.DataFrame(claims, columns=["claim", "paper", "this_run", "holds"])), ""]
 
-    # stage times
-    lines += ["## Stages and wall time", ""]
-    rec = pd.DataFrame([dataclasses.asdict(r) for r in records], columns=["name", "wall_s", "hits", "misses",
-                                                                           "reused_s", "status", "error"])
-    if len(rec):
-        rec = rec.rename(columns={"name": "stage", "wall_s": "wall time [s]", "hits": "cached results reused",
-                                  "misses": "results computed", "reused_s": "compute time of the reused [s]"})
-        lines += [markdown_table(rec, floatfmt=".1f"), ""]
-    lines += [f"Data loading took {load_s:.1f} s. Wall times are on this machine (2 cores shared with other jobs, "
-              "so under load). A stage whose results were cached only reloads them; the last column is what "
-              "those results cost when they were computed (0 where an older cache did not record it).", ""]
-    if len(history) > 1:
-        lines += ["Runs into this folder (newest last):", "", markdown_table(history, floatfmt=".1f"), ""]
-
-    # stages
-    for name in [r.name for r in records]:
-        result = results.get(name)
-        if result is None:
-            continue
-        lines += [f"## {result.title}", ""]
-        if result.text:
-            lines += [result.text.strip(), ""]
-        for path, caption in result.figures:
-            lines += [f"![{caption}]({path})", "", f"*{caption}*", ""]
-        linked = []
-        for tname, table in result.tables.items():
-            if (result.inline is not None and tname not in result.inline) or len(table) > 60:
-                linked.append(f"[{tname}](tables/{tname}.csv) ({len(table)} rows)")
-                continue
-            lines += [f"**Table `{tname}`** ([csv](tables/{tname}.csv))", "", markdown_table(table), ""]
-        if linked:
-            lines += ["More tables: " + ", ".join(linked) + ".", ""]
-
-    # settings and versions
-    lines += ["## Settings", "", "| setting | value |", "| --- | --- |"]
-    for key, value in settings.to_dict().items():
-        lines.append(f"| {key} | `{json.dumps(value)}` |")
-    lines += ["", "## Versions", "", "| library | version |", "| --- | --- |"]
-    for key, value in versions().items():
-        lines.append(f"| {key} | {value} |")
-    lines += ["", "## Caching", "",
-              "Intermediate results are cached under `cache/` (one file per result, named by a hash of the settings "
-              "it depends on); rerunning the same command reuses them, a changed setting recomputes what it "
-              "affects. Delete `cache/` (or pass `--no-cache`) to recompute everything.", ""]
+    lines += _stage_time_lines(records, history, load_s)
+    lines += _stage_lines(records, results)
+    lines += _settings_lines(settings)
     report = out / "report.md"
     with atomic_path(report) as tmp:
         tmp.write_text(portable("\n".join(lines)))
