@@ -3,6 +3,7 @@
     python benchmarks/bench_scale.py scale --days 1 3 10       # in-memory vs streamed fit (subprocess each)
     python benchmarks/bench_scale.py dask --days 10            # Dask, 1 vs 2 workers, and equality with serial
     python benchmarks/bench_scale.py update                    # ATC hours 9-11 + 13, 14, 15, 16: update vs refit
+    python benchmarks/bench_scale.py update-cli                # the same +13 step as CLI processes, alternating
     python benchmarks/bench_scale.py plot                      # benchmarks/results/scale.png from the CSVs
 
 Synthetic days (:func:`write_days`): the 15 files of 24 Oct (train + test, 426,134 rows at 1 Hz) as one file per
@@ -285,6 +286,48 @@ def cmd_plot(args) -> int:
     return 0
 
 
+def _timed(cmd: list[str]) -> float:
+    """Wall time [s] of one command line (its output discarded); a failure stops the benchmark."""
+    t0 = time.perf_counter()
+    subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    return time.perf_counter() - t0
+
+
+def cmd_update_cli(args) -> int:
+    """``bayes-cliff update`` (the 9-11 map + hour 13) against ``bayes-cliff fit`` (9-11 + 13) as separate
+    processes, alternating, each wall time including start-up, reading and writing; the persistent compilation
+    cache is warmed by one run of each first. Rows to ``results/scale_update_cli{tag}.csv``."""
+    import pandas as pd
+
+    from bayes_cliff.data.paths import shared_data_dir
+
+    atc = shared_data_dir() / "atc"
+    exe = str(Path(sys.executable).with_name("bayes-cliff"))
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        for name, hours in (("h911", (9, 10, 11)), ("h91113", (9, 10, 11, 13))):
+            (tmp / name).mkdir()
+            for h in hours:
+                (tmp / name / f"atc-1024-{h}_train.csv").symlink_to(atc / f"atc-1024-{h}_train.csv")
+        common = ["--format", "atc-1hz", "--seed", "0", "--quiet"]
+        fit = [exe, "fit", "--data", str(tmp / "h91113" / "*.csv"), *common, "--out", str(tmp / "refit.nc")]
+        upd = [exe, "update", "--map", str(tmp / "m911.nc"), "--data", str(atc / "atc-1024-13_train.csv"), *common,
+               "--out", str(tmp / "m13.nc")]
+        _timed([exe, "fit", "--data", str(tmp / "h911" / "*.csv"), *common, "--out", str(tmp / "m911.nc")])
+        _timed(upd), _timed(fit)  # warm the persistent compilation cache
+        rows = []
+        for rep in range(1, args.repeats + 1):
+            for method, cmd in (("update", upd), ("refit", fit)):
+                rows.append({"kind": "cli", "after": "+13", "rep": rep, "method": method,
+                             "wall_s": round(_timed(cmd), 2), "load": _load()})
+                print(rows[-1], flush=True)
+    table = pd.DataFrame(rows)
+    ratio = table.pivot(index="rep", columns="method", values="wall_s")
+    print("update / refit per repeat:", (ratio["update"] / ratio["refit"]).round(2).tolist())
+    table.to_csv(RESULTS / f"scale_update_cli{args.tag}.csv", index=False)
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     if argv[:1] == ["run-one"]:
@@ -307,9 +350,13 @@ def main(argv: list[str] | None = None) -> int:
     u.add_argument("--birth-iter", type=int, help="update(..., birth_iter=) (default: update's)")
     u.add_argument("--birth-max-iter", type=int, help="update(..., birth_max_iter=) (default: update's)")
     u.add_argument("--tag", default="", help="suffix of the CSV name (scale_update{tag}.csv)")
+    c = sub.add_parser("update-cli")
+    c.add_argument("--repeats", type=int, default=3)
+    c.add_argument("--tag", default="", help="suffix of the CSV name (scale_update_cli{tag}.csv)")
     sub.add_parser("plot")
     args = ap.parse_args(argv)
-    return {"scale": cmd_scale, "dask": cmd_dask, "update": cmd_update, "plot": cmd_plot}[args.cmd](args)
+    return {"scale": cmd_scale, "dask": cmd_dask, "update": cmd_update, "update-cli": cmd_update_cli,
+            "plot": cmd_plot}[args.cmd](args)
 
 
 if __name__ == "__main__":
