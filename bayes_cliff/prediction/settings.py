@@ -249,20 +249,12 @@ def check_settings(s: PredictSettings) -> None:
         raise SettingsError(f"predict: report_horizons must be positive [s], got {s.report_horizons}")
     if not (isinstance(s.speed_pull, int | float) and 0 <= s.speed_pull <= 1):
         raise SettingsError(f"predict: speed_pull must be a number in [0, 1], got {s.speed_pull}")
-    if not (isinstance(s.heading_sd, int | float) and math.isfinite(s.heading_sd) and s.heading_sd >= 0):
-        raise SettingsError(f"predict: heading_sd must be a finite number >= 0 [rad/sqrt(s)], got {s.heading_sd}")
-    if not (isinstance(s.speed_sd, int | float) and math.isfinite(s.speed_sd) and s.speed_sd >= 0):
-        raise SettingsError(f"predict: speed_sd must be a finite number >= 0 [m/s/sqrt(s)], got {s.speed_sd}")
-    if not (isinstance(s.pace_sd, int | float) and math.isfinite(s.pace_sd) and s.pace_sd >= 0):
-        raise SettingsError(f"predict: pace_sd must be a finite number >= 0, got {s.pace_sd}")
-    if not (isinstance(s.search_sd, int | float) and math.isfinite(s.search_sd) and s.search_sd >= 0):
-        raise SettingsError(f"predict: search_sd must be a finite number >= 0 [rad], got {s.search_sd}")
-    if not (isinstance(s.memory_s, int | float) and math.isfinite(s.memory_s) and s.memory_s >= 0):
-        raise SettingsError(f"predict: memory_s must be a finite number >= 0 [s], got {s.memory_s}")
-    if not (isinstance(s.resp_temp, int | float) and math.isfinite(s.resp_temp) and s.resp_temp >= 1):
-        raise SettingsError(f"predict: resp_temp must be a finite number >= 1, got {s.resp_temp}")
-    if not (isinstance(s.blend_s, int | float) and math.isfinite(s.blend_s) and s.blend_s >= 0):
-        raise SettingsError(f"predict: blend_s must be a finite number >= 0 [s], got {s.blend_s}")
+    for name, low, unit in (("heading_sd", 0, " [rad/sqrt(s)]"), ("speed_sd", 0, " [m/s/sqrt(s)]"), ("pace_sd", 0, ""),
+                            ("search_sd", 0, " [rad]"), ("memory_s", 0, " [s]"), ("resp_temp", 1, ""),
+                            ("blend_s", 0, " [s]")):
+        value = getattr(s, name)
+        if not (isinstance(value, int | float) and math.isfinite(value) and value >= low):
+            raise SettingsError(f"predict: {name} must be a finite number >= {low}{unit}, got {value}")
     if not (isinstance(s.tries, numbers.Integral) and 1 <= s.tries <= 64):
         raise SettingsError(f"predict: tries must be an integer in 1..64, got {s.tries}")
     if not (isinstance(s.standing_window, numbers.Integral) and s.standing_window >= 1 and s.standing_distance >= 0):

@@ -151,17 +151,9 @@ def test_a_visited_cell_gains_the_component_of_a_new_flow():
 def test_per_group_stopping_equals_one_long_run(online, halves):
     """Rounds of 3 iterations on ever smaller groups of still-moving cells give each cell the iterations, mixture
     and statistics of one run of ``max_iter`` over all cells (a cell's stepwise EM depends only on its own rows)."""
-    from bayes_cliff.maps.fit import resolve
-    from bayes_cliff.maps.stream import gather_members
-    from bayes_cliff.maps.update import _batch_cells, _grid_of, map_keys, update_visited
+    from bayes_cliff.maps.update import update_visited
 
-    grid = _grid_of(online, FIXED, None, None, None)
-    _, priors, fset, _ = resolve(FIXED, priors=None, engine="em")
-    members = gather_members(halves[1].observations(), grid)
-    keys = map_keys(online.map, grid)
-    visit = np.flatnonzero(np.isin(keys, members.cell_keys[members.moving > 0]))
-    cells = _batch_cells(members, keys[visit], grid)
-    cmap, stats = online.map.take(visit), online.stats.scaled(0.8).take(visit)
+    cells, cmap, stats, priors, fset = _visited(online, halves)
     one = update_visited(cells, cmap, stats, priors, fset, max_iter=12, tol=fset.tol, round_iter=12)
     rounds = update_visited(cells, cmap, stats, priors, fset, max_iter=12, tol=fset.tol, round_iter=3)
     assert len(np.unique(one[2])) > 1  # cells stop at different iterations
