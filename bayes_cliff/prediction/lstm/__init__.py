@@ -64,7 +64,6 @@ from bayes_cliff.prediction.lstm.settings import LR_SCHEDULES, LSTMSettings
 from bayes_cliff.prediction.lstm.train import (
     TrainingDiverged,
     cached_chunk,
-    cached_train_step,
     fit_arrays,
     fit_many,
     make_optimizer,
@@ -87,7 +86,7 @@ from bayes_cliff.prediction.lstm.windows import (
 
 __all__ = [
     "FORMAT", "LR_SCHEDULES", "LSTM", "LSTMSettings", "Normaliser", "PREDICT_CHUNK", "Plateau", "RATE_TOLERANCE",
-    "TrainedLSTM", "TrainingDiverged", "VERSION", "at_rate", "cached_chunk", "cached_train_step", "curves_table",
+    "TrainedLSTM", "TrainingDiverged", "VERSION", "at_rate", "cached_chunk", "curves_table",
     "displacements",
     "fit_arrays", "fit_many", "init_model", "is_complete", "load", "loss_fn", "make_optimizer", "make_train_step",
     "padded_to_tracks", "predict", "predict_tracks", "rollout", "rollout_jit", "save", "split_tracks",

@@ -60,8 +60,8 @@ def make_train_step(optimizer: optax.GradientTransformation, batch_size: int, *,
     The batch (``batch_size`` windows, uniform with replacement among the first ``n``; rows past ``n`` are padding)
     is drawn inside the step from the full window arrays with ``key``. ``displace`` runs the model
     (:func:`~bayes_cliff.prediction.lstm.model.displacements`; :func:`bayes_cliff.loops.lstm.make_train_step_loop` is
-    the plain-loop reference). (:func:`fit_arrays` uses :func:`cached_train_step` and pads the windows to a power of
-    two, so repeated trainings compile once per size bucket.)
+    the plain-loop reference). (:func:`fit_arrays` runs it ``vmap``-ed inside :func:`cached_chunk` and pads the
+    windows to a power of two, so repeated trainings compile once per size bucket.)
     """
 
     def step(model, opt_state, norm, inputs, targets, n, key, lr_scale=1.0):
@@ -72,13 +72,6 @@ def make_train_step(optimizer: optax.GradientTransformation, batch_size: int, *,
         return eqx.apply_updates(model, updates), opt_state, loss
 
     return eqx.filter_jit(step) if jit else step
-
-
-@functools.lru_cache(maxsize=16)
-def cached_train_step(learning_rate: float, clip_norm: float, batch_size: int):
-    """(optimizer, jitted single-model step) for these settings, built once per process (benchmarks, loops)."""
-    optimizer = make_optimizer(LSTMSettings(learning_rate=learning_rate, clip_norm=clip_norm))
-    return optimizer, make_train_step(optimizer, batch_size)
 
 
 def _val_loss_of(model, norm, inputs, targets, n):
