@@ -12,7 +12,9 @@ temporary folder (never the repository). Each fit runs in its own process (``run
 time and peak RSS (``getrusage``; Dask: the client process and the largest worker). Numbers go to
 ``benchmarks/results/scale*.csv``. ``update`` times in-process calls in one process (reading excluded; the
 refit's shapes are compiled by the start fit, an update's first call of an hour may compile; JAX's persistent
-cache is used when ``JAX_COMPILATION_CACHE_DIR`` is set); ``--decays 0.8 --tag X`` for one decay. Not a test.
+cache is used when ``JAX_COMPILATION_CACHE_DIR`` is set; each update is timed twice: its first call (the +13 one is the
+process's first) and once more with every program traced, in wall and CPU seconds); ``--decays 0.8 --tag X`` for
+one decay. Not a test.
 """
 
 from __future__ import annotations
@@ -220,22 +222,29 @@ def cmd_update(args) -> int:
         hist.append(h)
         th = h + 1 if h < 16 else 16
         data = history(hist)
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         refit = bc.fit(data, key=key, progress=False)
-        t_refit = time.perf_counter() - t0
+        t_refit, c_refit = time.perf_counter() - t0, time.process_time() - c0
         s_refit = score(refit, test[th])
         rows.append({"after": f"+{h}", "test_hour": th, "method": "refit", "decay": None,
                      "loglik": s_refit["loglik_mean"], "n_obs": s_refit["n_obs"], "wall_s": t_refit,
-                     "load": _load()})
+                     "cpu_s": c_refit, "load": _load()})
         for d in args.decays:
-            t0 = time.perf_counter()
-            online[d] = update(online[d], train[h], decay=d, key=jax.random.fold_in(key, h), **opts)
-            t_up = time.perf_counter() - t0
+            t0, c0 = time.perf_counter(), time.process_time()
+            before = online[d]
+            online[d] = update(before, train[h], decay=d, key=jax.random.fold_in(key, h), **opts)
+            t_up, c_up = time.perf_counter() - t0, time.process_time() - c0
+            t0, c0 = time.perf_counter(), time.process_time()  # the same update again: every program traced
+            update(before, train[h], decay=d, key=jax.random.fold_in(key, h), **opts)
+            t_again, c_again = time.perf_counter() - t0, time.process_time() - c0
             s = score(online[d].map, test[th])
             rows.append({"after": f"+{h}", "test_hour": th, "method": "update", "decay": d, "loglik": s["loglik_mean"],
-                         "n_obs": s["n_obs"], "wall_s": t_up, "load": _load()})
-            print(f"+{h} -> test {th}: decay {d:g}: {s['loglik_mean']:.4f} nats/obs ({s['n_obs']} obs) in {t_up:.1f} s;"
-                  f" refit {s_refit['loglik_mean']:.4f} in {t_refit:.1f} s", flush=True)
+                         "n_obs": s["n_obs"], "wall_s": t_up, "cpu_s": c_up, "wall_again_s": t_again,
+                         "cpu_again_s": c_again, "load": _load()})
+            print(f"+{h} -> test {th}: decay {d:g}: {s['loglik_mean']:.4f} nats/obs ({s['n_obs']} obs) in {t_up:.1f} s "
+                  f"({c_up:.1f} CPU s; again {t_again:.1f} / {c_again:.1f}); refit {s_refit['loglik_mean']:.4f} in "
+                  f"{t_refit:.1f} s ({c_refit:.1f} CPU s); update / refit {t_up / t_refit:.2f} wall, "
+                  f"{c_up / c_refit:.2f} CPU", flush=True)
     # hour 9 -> 10: our fit of hour 9 against the published online map of hour 9
     ours = bc.fit(train[9], key=key, progress=False)
     pub = _online_reference(atc / "online-cliff-1024-9_10.csv")

@@ -31,6 +31,7 @@ import pandas as pd
 from jax.scipy.special import logsumexp
 
 from bayes_cliff.angles import circular_mean, wrap_positive
+from bayes_cliff.arrays import to_device
 from bayes_cliff.errors import DataWarning, InputError
 from bayes_cliff.maps.distributions import swgmm
 
@@ -121,11 +122,13 @@ class CliffMap:
     def take(self, index) -> CliffMap:
         """The locations at ``index`` (in that order), of every draw; ratios and counts are kept as they are."""
         idx = np.asarray(index, np.int64).reshape(-1)
-        at = (lambda a: a[:, idx]) if self.is_posterior else (lambda a: a[idx])
+        # indexed on the host: a JAX gather would compile one program per index length (~50 ms each)
+        on = lambda a: to_device(np.asarray(a)[idx])  # noqa: E731
+        at = (lambda a: to_device(np.asarray(a)[:, idx])) if self.is_posterior else on
         return dataclasses.replace(
-            self, centres=self.centres[idx], weights=at(self.weights), means=at(self.means), covs=at(self.covs),
-            mask=at(self.mask), observation_ratio=self.observation_ratio[idx], motion_ratio=self.motion_ratio[idx],
-            counts=self.counts[idx],
+            self, centres=on(self.centres), weights=at(self.weights), means=at(self.means), covs=at(self.covs),
+            mask=at(self.mask), observation_ratio=on(self.observation_ratio), motion_ratio=on(self.motion_ratio),
+            counts=on(self.counts),
         )
 
     def posterior_mean(self) -> CliffMap:

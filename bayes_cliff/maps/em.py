@@ -47,6 +47,7 @@ import numpy as np
 from jax import lax
 
 from bayes_cliff.angles import TWO_PI, wrap_pi, wrap_positive
+from bayes_cliff.arrays import f32, to_device
 from bayes_cliff.errors import DataWarning, SettingsError
 from bayes_cliff.maps.cells import CellObservations, RaggedCells, _ranges, as_ragged, numpy_rng, pack_rows, row_buckets
 from bayes_cliff.maps.cliffmap import COV_FLOOR, CliffMap
@@ -100,7 +101,7 @@ class PriorArrays(NamedTuple):
 
     @classmethod
     def of(cls, priors: Priors) -> PriorArrays:
-        f = partial(jnp.asarray, dtype=jnp.float32)
+        f = f32
         k, a, nu = priors.n_components, priors.dirichlet_alpha, priors.cov_df
         psi = np.asarray(priors.psi(), np.float64)
         log_const = math.lgamma(k * a) - k * math.lgamma(a)
@@ -318,12 +319,12 @@ def kmeans_init(sub, sub_mask, rng: np.random.Generator, priors: Priors, lloyd_i
     n = hard.sum(-1)
     s1 = np.einsum("cks,cksd->ckd", hard, d)
     s2 = np.einsum("cksd,ckse->ckde", hard[..., None] * d, d, optimize=True)
-    f32 = partial(np.asarray, dtype=np.float32)
-    stats = SuffStats(n=f32(n), s1=f32(s1), s2=f32(s2), loglik=np.zeros(c, np.float32), count=f32(m.sum(-1)))
+    h32 = partial(np.asarray, dtype=np.float32)
+    stats = SuffStats(n=h32(n), s1=h32(s1), s2=h32(s2), loglik=np.zeros(c, np.float32), count=h32(m.sum(-1)))
     prior_cov = np.asarray(priors.psi()) / (priors.cov_df - 3.0)
     params = EMParams(
         weights=np.full((c, k), 1.0 / k, np.float32),
-        means=f32(mu),
+        means=h32(mu),
         covs=np.broadcast_to(prior_cov, (c, k, 2, 2)).astype(np.float32),
         alive=np.ones((c, k), bool),
     )
@@ -444,21 +445,21 @@ def _run_buckets(cells: RaggedCells, priors: Priors, key, *, max_iter, tol, wind
             rows = _ranges(packed.first_row[idx], packed.n_rows[idx])
             size = max(rows_per_bucket, _next_pow2(len(rows)))
             pad = partial(_pad_to, n=size)
-            args = (
-                jnp.asarray(pad(packed.values[rows])),
-                jnp.asarray(pad(packed.mask[rows])),
-                jnp.asarray(pad(np.repeat(np.arange(n, dtype=np.int32), packed.n_rows[idx]))),
-                EMParams(*(jnp.asarray(pad(a[idx])) for a in (w, mu, cov, alive))),
+            args = (  # NumPy arguments: jnp.asarray would compile a staging program per shape (bayes_cliff.arrays)
+                pad(packed.values[rows]),
+                pad(packed.mask[rows]),
+                pad(np.repeat(np.arange(n, dtype=np.int32), packed.n_rows[idx])),
+                EMParams(*(pad(a[idx]) for a in (w, mu, cov, alive))),
                 SuffStats(
-                    n=jnp.asarray(pad(st_n[idx])), s1=jnp.asarray(pad(st_s1[idx])), s2=jnp.asarray(pad(st_s2[idx])),
-                    loglik=jnp.zeros(size, jnp.float32), count=jnp.asarray(pad(np.ones(n, np.float32))),
+                    n=pad(st_n[idx]), s1=pad(st_s1[idx]), s2=pad(st_s2[idx]),
+                    loglik=np.zeros(size, np.float32), count=pad(np.ones(n, np.float32)),
                 ),
-                jnp.asarray(pad(lp[idx], fill=-np.inf)),
-                jnp.asarray(np.arange(size) >= n),
-                jnp.int32(it0),
-                jnp.int32(max_iter),
+                pad(lp[idx], fill=-np.inf),
+                np.arange(size) >= n,
+                np.int32(it0),
+                np.int32(max_iter),
                 prior,
-                jnp.float32(tol),
+                np.float32(tol),
             )
             params, stats, lpb, cv, tr = _iterate_bucket(*args, windings=int(windings), steps=int(round_steps))
             w[idx], mu[idx] = np.asarray(params.weights)[:n], np.asarray(params.means)[:n]
@@ -499,16 +500,15 @@ def to_cliffmap(cells: RaggedCells | CellObservations, params: EMParams, *, sour
     means = np.where(alive[..., None], means, 0.0)
     means[..., 0] = wrap_positive(means[..., 0])  # [0, 2π) also after the float32 cast below
     covs = np.where(alive[..., None, None], covs, np.eye(2))
-    f32 = partial(jnp.asarray, dtype=jnp.float32)
     return CliffMap(
         centres=f32(cells.centres[keep]),
         weights=f32(w[keep]),
         means=f32(means[keep]),
         covs=f32(covs[keep]),
-        mask=jnp.asarray(alive[keep]),
+        mask=to_device(alive[keep]),
         observation_ratio=f32(cells.observation_ratio[keep]),
         motion_ratio=f32(cells.motion_ratio[keep]),
-        counts=jnp.asarray(cells.counts[keep], jnp.int32),
+        counts=to_device(cells.counts[keep], np.int32),
         resolution=float(cells.resolution),
         radius=float(cells.radius),
     )

@@ -19,6 +19,7 @@ import numpy as np
 import pandas as pd
 
 from bayes_cliff.angles import TWO_PI
+from bayes_cliff.arrays import to_device
 from bayes_cliff.atomic import atomic_path
 from bayes_cliff.errors import DataWarning, InputError, SettingsError
 from bayes_cliff.maps.cliffmap import TABLE_COLUMNS, CliffMap
@@ -238,17 +239,17 @@ def from_dataset(ds) -> CliffMap:
     if posterior:
         ds = ds.stack(_d=("chain", "draw")).transpose("_d", ...) if "chain" in ds.dims else ds.transpose("draw", ...)
     n_draws = int(np.asarray(ds["weight"]).shape[0]) if posterior else None
-    f32 = lambda v: jnp.asarray(np.asarray(v), jnp.float32)  # noqa: E731
+    f32 = lambda v: to_device(np.asarray(v), np.float32)  # noqa: E731  (no staging compile: bayes_cliff.arrays)
     means = np.stack([np.asarray(ds["theta"]), np.asarray(ds["rho"])], axis=-1)
     return CliffMap(
         centres=f32(np.stack([ds["x"].values, ds["y"].values], -1)),
         weights=f32(ds["weight"]),
         means=f32(means),
         covs=f32(ds["cov"]),
-        mask=jnp.asarray(np.asarray(ds["active"]).astype(bool)),
+        mask=to_device(np.asarray(ds["active"]).astype(bool)),
         observation_ratio=f32(ds["observation_ratio"]),
         motion_ratio=f32(ds["motion_ratio"]),
-        counts=jnp.asarray(np.asarray(ds["count"]), jnp.int32),
+        counts=to_device(np.asarray(ds["count"]), np.int32),
         resolution=float(ds.attrs.get("resolution", 1.0)),
         radius=float(ds.attrs.get("radius", 1.0)),
         n_draws=n_draws,
@@ -286,17 +287,30 @@ def read(path: str | Path, *, resolution: float | None = None, radius: float | N
     :func:`read_table`) or ``.nc`` (written by :func:`write`; ``map_format`` does not apply)."""
     path = Path(path)
     if path.suffix.lower() in (".nc", ".netcdf"):
-        import xarray as xr
-
-        if not path.is_file():
-            raise InputError(str(path), "map file not found")
-        try:
-            with xr.open_dataset(path, engine="h5netcdf") as ds:
-                cmap = from_dataset(ds.load())
-        except (OSError, KeyError, ValueError) as err:
-            raise InputError(str(path), f"not a bayes-cliff map NetCDF ({err})") from None
-        return _repair_covariances_nc(cmap, str(path))
+        return _map_of(_load_nc(path), path)
     return read_csv(path, resolution=resolution, radius=radius, map_format=map_format)
+
+
+def _load_nc(path: Path):
+    """The NetCDF file's dataset, loaded into memory (InputError if it is missing or not readable)."""
+    import xarray as xr
+
+    if not path.is_file():
+        raise InputError(str(path), "map file not found")
+    try:
+        with xr.open_dataset(path, engine="h5netcdf") as ds:
+            return ds.load()
+    except (OSError, ValueError) as err:
+        raise InputError(str(path), f"not a bayes-cliff map NetCDF ({err})") from None
+
+
+def _map_of(ds, path: Path) -> CliffMap:
+    """The map in a loaded NetCDF dataset, covariances repaired (InputError if it is not a bayes-cliff map)."""
+    try:
+        cmap = from_dataset(ds)
+    except (KeyError, ValueError) as err:
+        raise InputError(str(path), f"not a bayes-cliff map NetCDF ({err})") from None
+    return _repair_covariances_nc(cmap, str(path))
 
 
 def _repair_covariances_nc(cmap: CliffMap, source: str) -> CliffMap:
@@ -326,11 +340,9 @@ def read_online(path: str | Path):
     if path.suffix.lower() not in (".nc", ".netcdf"):
         raise InputError(str(path), "has no sufficient statistics (a CSV map holds only the mixtures): refit with "
                          "`bayes-cliff fit --out MAP.nc` to get a map that can be updated")
-    import xarray as xr
-
-    cmap = read(path)
-    with xr.open_dataset(path, engine="h5netcdf") as ds:
-        stats = stats_from_dataset(ds.load())
+    ds = _load_nc(path)  # opened once for the map and its statistics
+    cmap = _map_of(ds, path)
+    stats = stats_from_dataset(ds)
     if stats is None:
         raise InputError(str(path), "has no sufficient statistics (written without them, e.g. by an SVI fit or an "
                          "older version): refit it with `bayes-cliff fit ... --out MAP.nc` (EM), which stores them")

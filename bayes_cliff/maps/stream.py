@@ -41,6 +41,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from bayes_cliff.angles import TWO_PI
+from bayes_cliff.arrays import to_device
 from bayes_cliff.errors import SettingsError
 from bayes_cliff.maps import cells as cells_mod
 from bayes_cliff.maps.cells import RaggedCells, pack_rows, row_buckets
@@ -253,16 +254,16 @@ def cell_stats(cells: RaggedCells, cmap: CliffMap, *, windings: int = 1, row_len
     pad = lambda a, fill=0: np.concatenate([np.asarray(a), np.full((cp - c,) + a.shape[1:], fill, a.dtype)])  # noqa: E731
     covs = pad(np.asarray(cmap.covs, np.float32))
     covs[c:] = np.eye(2, dtype=np.float32)
-    params = EMParams(jnp.asarray(pad(np.asarray(cmap.weights, np.float32))),
-                      jnp.asarray(pad(np.asarray(cmap.means, np.float32))), jnp.asarray(covs),
-                      jnp.asarray(pad(np.asarray(cmap.mask, bool), False)))
+    params = EMParams(to_device(pad(np.asarray(cmap.weights, np.float32))),
+                      to_device(pad(np.asarray(cmap.means, np.float32))), to_device(covs),
+                      to_device(pad(np.asarray(cmap.mask, bool), False)))
     n, s1, s2 = np.zeros((cp, k)), np.zeros((cp, k, 2)), np.zeros((cp, k, 2, 2))
     packed = pack_rows(cells, row_length)
     for lo in range(0, len(packed.row_cell), bucket_rows):
         sl = slice(lo, lo + bucket_rows)
         padr = partial(_pad_rows, n=bucket_rows)
-        out = _stats_rows(jnp.asarray(padr(packed.values[sl])), jnp.asarray(padr(packed.mask[sl])),
-                          jnp.asarray(padr(packed.row_cell[sl])), params, n_cells=cp, windings=int(windings))
+        out = _stats_rows(padr(packed.values[sl]), padr(packed.mask[sl]), padr(packed.row_cell[sl]), params,
+                          n_cells=cp, windings=int(windings))
         n += np.asarray(out[0], np.float64)
         s1 += np.asarray(out[1], np.float64)
         s2 += np.asarray(out[2], np.float64)
@@ -293,14 +294,16 @@ def with_stats(cells: RaggedCells, cmap: CliffMap, fit_settings, origin=(0.0, 0.
 
 
 def fit_cells(cells: RaggedCells, samples: np.ndarray, priors, fit_settings, key, *, progress: bool = False,
-              origin=(0.0, 0.0)) -> OnlineMap:
+              origin=(0.0, 0.0), first_windings: int | None = 1) -> OnlineMap:
     """EM on in-memory cells (the ``[fit]`` settings: :func:`~.em.fit_em`, or with ``select = "bic"`` the
-    per-cell choice of :func:`~.select.fit_selected`, as :func:`bayes_cliff.fit`) and the statistics of their data."""
+    per-cell choice of :func:`~.select.fit_selected`, as :func:`bayes_cliff.fit`) and the statistics of their data.
+    ``first_windings``: of the BIC selection's first pass (:func:`~.select.fit_selected`)."""
     f = fit_settings
     em_fit = fit_em
     if getattr(f, "select", "fixed") == "bic":  # as bc.fit: K_max slots, then BIC per cell (maps/select.py)
-        from bayes_cliff.maps.select import fit_selected as em_fit
+        from bayes_cliff.maps.select import fit_selected
 
+        em_fit = partial(fit_selected, first_windings=first_windings)
         priors = dataclasses.replace(priors, n_components=int(f.max_components))
     cmap = em_fit(cells, priors, key, max_iter=f.max_iter, tol=f.tol, windings=f.windings, row_length=f.row_length,
                   bucket_slots=f.bucket_slots, init_size=f.init_size, lloyd_iters=f.lloyd_iters,
@@ -321,7 +324,7 @@ def concat_online(parts: list[OnlineMap]) -> OnlineMap:
     """One map from the maps of disjoint blocks (in block order)."""
     maps = [p.map for p in parts]
     first = maps[0]
-    cat = lambda f: jnp.concatenate([getattr(m, f) for m in maps])  # noqa: E731
+    cat = lambda f: to_device(np.concatenate([np.asarray(getattr(m, f)) for m in maps]))  # noqa: E731
     cmap = dataclasses.replace(first, **{f: cat(f) for f in ("centres", "weights", "means", "covs", "mask",
                                                             "observation_ratio", "motion_ratio", "counts")})
     return OnlineMap(cmap, MapStats.concat([p.stats for p in parts]))

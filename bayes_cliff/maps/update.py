@@ -41,6 +41,7 @@ import numpy as np
 from jax import lax
 
 from bayes_cliff.angles import wrap_pi
+from bayes_cliff.arrays import f32, to_device
 from bayes_cliff.errors import DataWarning, SettingsError
 from bayes_cliff.maps.cells import RaggedCells, _ranges, pack_rows, row_buckets
 from bayes_cliff.maps.cliffmap import CliffMap
@@ -64,6 +65,16 @@ SKIP_SHARE: float | None = None
 BIRTH_GAIN: float | None = 0.0
 #: births fit only where the new samples fit the cell worse than its old data by this much (:func:`surprise`)
 BIRTH_SURPRISE: float | None = None
+#: the births fit (a rough start, refined by stepwise EM): its k-means++ subsample per cell and Lloyd iterations
+#: (None: the ``[fit]`` settings), its first pass's cap on observations per cell (0: all) and windings (None: the
+#: ``[fit]`` windings, so the births fit and the new cells' fit reuse the compiled programs of the refit pass);
+#: chosen on the ATC hours 9-11 + 13..16 (``benchmarks/bench_scale.py update``, docs/scaling.md)
+BIRTH_INIT_SIZE: int | None = 128
+BIRTH_LLOYD: int | None = 3
+BIRTH_FIRST_CAP: int = 0
+BIRTH_FIRST_WINDINGS: int | None = None
+#: the BIC first pass's windings for cells new to the map (None: the ``[fit]`` windings, as above)
+FRESH_FIRST_WINDINGS: int | None = None
 _LOG_2PI = float(np.log(2 * np.pi))
 
 
@@ -164,14 +175,13 @@ def _stepwise_bucket(values, mask, row_cell, run: _Run, ref_means, stats: MapSta
     c = len(run.obj)
     covs = _pad(np.asarray(run.covs, np.float32), size)
     covs[c:] = np.eye(2, dtype=np.float32)
-    f32 = lambda a: jnp.asarray(a, jnp.float32)  # noqa: E731
     p0 = EMParams(f32(_pad(run.weights, size)), f32(_pad(run.means, size)), f32(covs),
-                  jnp.asarray(_pad(run.alive, size, False)))
+                  to_device(_pad(run.alive, size, False)))
     out = _stepwise(
-        jnp.asarray(_pad(values, size)), jnp.asarray(_pad(mask, size, False)), jnp.asarray(_pad(row_cell, size)), p0,
+        _pad(values, size), _pad(mask, size, False), _pad(row_cell, size), p0,
         f32(_pad(ref_means, size)), f32(_pad(stats.n, size)), f32(_pad(stats.s1, size)), f32(_pad(stats.s2, size)),
         f32(_pad(stats.count, size)), prior, f32(_pad(run.obj, size, -np.inf)),
-        jnp.asarray(_pad(run.n_iter, size), jnp.int32), jnp.float32(tol), jnp.int32(upto), windings=windings)
+        _pad(run.n_iter, size).astype(np.int32), np.float32(tol), np.int32(upto), windings=windings)
     params, n_iter, conv, obj, ll, ll_new, (n, s1, s2) = jax.device_get(out)
     cut = lambda a, t=None: np.asarray(a)[:c].astype(t) if t else np.asarray(a)[:c]  # noqa: E731
     return _Run(cut(params.weights), cut(params.means), cut(params.covs), cut(params.alive), cut(obj), cut(n_iter),
@@ -238,9 +248,8 @@ def update_visited(cells: RaggedCells, cmap: CliffMap, stats: MapStats, priors, 
                               fit_settings, upto=upto, tol=tol)
         run = sub if len(todo) == c else _put_rows(run, todo, sub)
         todo = todo[~sub.conv]
-    f32 = lambda a: jnp.asarray(a, jnp.float32)  # noqa: E731
     new = dataclasses.replace(cmap, weights=f32(run.weights), means=f32(run.means), covs=f32(run.covs),
-                              mask=jnp.asarray(run.alive))
+                              mask=to_device(run.alive))
     new, perm = sort_components(new)
     # statistics under the final mixtures: old (re-centred, pruned slots dropped) + E-step of the new samples
     take = lambda a: np.take_along_axis(a, perm.reshape(perm.shape + (1,) * (a.ndim - 2)), 1)  # noqa: E731
@@ -268,8 +277,7 @@ def sort_components(cmap: CliffMap) -> tuple[CliffMap, np.ndarray]:
     w = w / np.maximum(w.sum(1, keepdims=True), 1e-30)
     means = np.where(mask[..., None], means, 0.0)
     covs = np.where(mask[..., None, None], covs, np.eye(2))
-    f32 = lambda a: jnp.asarray(a, jnp.float32)  # noqa: E731
-    return dataclasses.replace(cmap, weights=f32(w), means=f32(means), covs=f32(covs), mask=jnp.asarray(mask)), order
+    return dataclasses.replace(cmap, weights=f32(w), means=f32(means), covs=f32(covs), mask=to_device(mask)), order
 
 
 # ------------------------------------------------------------------------------------------------ births
@@ -297,9 +305,8 @@ def birth_start(cmap: CliffMap, stats: MapStats, fresh: CliffMap, n_new) -> tupl
     mask = np.asarray(old.mask) | born
     w = np.where(mask, w, 0.0)
     w = w / np.maximum(w.sum(1, keepdims=True), 1e-30)
-    f32 = lambda a: jnp.asarray(a, jnp.float32)  # noqa: E731
     start = dataclasses.replace(old, weights=f32(w), means=f32(pick(old.means, new.means)),
-                                covs=f32(pick(old.covs, new.covs)), mask=jnp.asarray(mask))
+                                covs=f32(pick(old.covs, new.covs)), mask=to_device(mask))
     take = lambda a: np.take_along_axis(a, perm.reshape(perm.shape + (1,) * (a.ndim - 2)), 1)  # noqa: E731
     return start, stats._replace(n=take(stats.n), s1=take(stats.s1), s2=take(stats.s2))
 
@@ -316,12 +323,15 @@ def fit_births(cells: RaggedCells, priors, fit_settings, key, *, iters: int) -> 
     components are refined by stepwise EM afterwards) and no statistics."""
     f = fit_settings
     opts = dict(tol=f.tol, windings=f.windings, row_length=f.row_length, bucket_slots=f.bucket_slots,
-                init_size=f.init_size, lloyd_iters=f.lloyd_iters, round_steps=f.round_steps, progress=False)
+                init_size=min(f.init_size, BIRTH_INIT_SIZE or f.init_size),
+                lloyd_iters=f.lloyd_iters if BIRTH_LLOYD is None else BIRTH_LLOYD, round_steps=f.round_steps,
+                progress=False)
     if getattr(f, "select", "fixed") == "bic":
         from bayes_cliff.maps.select import fit_selected
 
         priors = dataclasses.replace(priors, n_components=int(f.max_components))
-        return fit_selected(cells, priors, key, max_iter=iters, first_iter=iters, refit_iter=iters, **opts)
+        return fit_selected(cells, priors, key, max_iter=iters, first_iter=iters, refit_iter=iters,
+                            first_cap=BIRTH_FIRST_CAP, first_windings=BIRTH_FIRST_WINDINGS, **opts)
     from bayes_cliff.maps.em import fit_em
 
     return fit_em(cells, priors, key, max_iter=iters, **opts)
@@ -535,7 +545,7 @@ def update(online: OnlineMap, trajectories, *, decay: float = DEFAULT_DECAY, key
         cells = _batch_cells(members, fkeys, grid)
         cells = cells._replace(motion_ratio=(members.moving[fresh] / members.samples[fresh]).astype(np.float32))
         fitted = fit_cells(cells, members.samples[fresh], priors, fset, key, progress=progress,
-                           origin=(grid.origin_x, grid.origin_y))
+                           origin=(grid.origin_x, grid.origin_y), first_windings=FRESH_FIRST_WINDINGS)
         parts.append((map_keys(fitted.map, grid), fitted.map, fitted.stats))
     k = max(p[1].n_components for p in parts)
     parts = [(keys_, *_pad_components(m, st, k)) for keys_, m, st in parts]
@@ -550,9 +560,9 @@ def _pad_components(cmap: CliffMap, stats: MapStats, k: int) -> tuple[CliffMap, 
     c = cmap.n_locations
     z = lambda a, *tail: np.concatenate([np.asarray(a), np.zeros((c, extra, *tail), np.asarray(a).dtype)], 1)  # noqa: E731
     eye = np.broadcast_to(np.eye(2, dtype=np.float32), (c, extra, 2, 2))
-    cmap = dataclasses.replace(cmap, weights=jnp.asarray(z(cmap.weights)), means=jnp.asarray(z(cmap.means, 2)),
-                               covs=jnp.asarray(np.concatenate([np.asarray(cmap.covs), eye], 1)),
-                               mask=jnp.asarray(z(cmap.mask)))
+    cmap = dataclasses.replace(cmap, weights=to_device(z(cmap.weights)), means=to_device(z(cmap.means, 2)),
+                               covs=to_device(np.concatenate([np.asarray(cmap.covs), eye], 1)),
+                               mask=to_device(z(cmap.mask)))
     return cmap, stats._replace(n=z(stats.n), s1=z(stats.s1, 2), s2=z(stats.s2, 2, 2))
 
 
@@ -561,7 +571,7 @@ def _put(cmap: CliffMap, idx, part: CliffMap) -> CliffMap:
     for name in ("weights", "means", "covs", "mask"):
         a = np.array(getattr(cmap, name))
         a[idx] = np.asarray(getattr(part, name))
-        f[name] = jnp.asarray(a)
+        f[name] = to_device(a)
     return dataclasses.replace(cmap, **f)
 
 
@@ -579,7 +589,6 @@ def _assemble(parts, updates: int) -> OnlineMap:
     cmap, stats = joined.map.take(order), joined.stats.take(order)
     count = stats.count
     cmap = dataclasses.replace(
-        cmap, observation_ratio=jnp.asarray(count / max(count.max(initial=0), 1e-30), jnp.float32),
-        motion_ratio=jnp.asarray(count / np.maximum(stats.samples, 1e-30), jnp.float32),
-        counts=jnp.asarray(np.round(count), jnp.int32))
+        cmap, observation_ratio=f32(count / max(count.max(initial=0), 1e-30)),
+        motion_ratio=f32(count / np.maximum(stats.samples, 1e-30)), counts=to_device(np.round(count), np.int32))
     return OnlineMap(cmap, stats._replace(updates=updates))
