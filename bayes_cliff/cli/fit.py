@@ -62,6 +62,8 @@ def run(args) -> int:
     write(online if online is not None else cmap, out)
     kind = "posterior map" if cmap.n_draws is not None else "map"
     extra = f", {cmap.n_draws} draws" if cmap.n_draws is not None else ""
+    if getattr(cmap, "prior_only", None) is not None:  # the posterior's empty slots: mass, not components
+        extra += f", {int(cmap.prior_only.sum())} prior-only slots"
     print(f"wrote {kind} {out}: {cmap.n_locations} locations, {cmap.n_active_components()} components{extra} "
           f"(resolution {cmap.resolution:g} m, radius {cmap.radius:g} m)")
     return 0

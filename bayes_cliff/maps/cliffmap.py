@@ -59,6 +59,11 @@ class CliffMap:
         resolution: grid spacing [m] (static).
         radius: gathering radius used when fitting [m] (static).
         n_draws: D, the number of posterior draws, or ``None`` for a point map (static).
+        prior_only: (L, K) bool or ``None``: slots in ``mask`` that no observation supports, drawn from their
+            prior (a posterior map's empty slots, :func:`bayes_cliff.maps.laplace.empty_slot_draws`). Their mass
+            counts in the density (``log_prob``, ``sample``, ``mixture``); they are not fitted components:
+            :meth:`fitted`, :meth:`posterior_mean` (so tables, arrows, KL, NUTS starts) and
+            :meth:`n_active_components` leave them out.
     """
 
     centres: jax.Array
@@ -72,6 +77,7 @@ class CliffMap:
     resolution: float = 1.0
     radius: float = 1.0
     n_draws: int | None = None
+    prior_only: jax.Array | None = None
 
     def __post_init__(self):
         """Check that the mixture arrays have the draw axis ``n_draws`` says (concrete arrays only: inside
@@ -85,6 +91,11 @@ class CliffMap:
                 kind = "a point map (n_draws=None)" if self.n_draws is None else f"{self.n_draws} draws"
                 raise ValueError(f"CliffMap.{name} has shape {tuple(a.shape)}, which does not fit {kind}; a posterior "
                                  "map has a leading draw axis and says so with n_draws=D")
+        po = self.prior_only
+        if isinstance(po, (np.ndarray, jax.Array)) and not isinstance(po, jax.core.Tracer):
+            if tuple(po.shape) != tuple(self.weights.shape[-2:]):
+                raise ValueError(f"CliffMap.prior_only has shape {tuple(po.shape)}; it must be (locations, slots) = "
+                                 f"{tuple(self.weights.shape[-2:])}, the same for every draw")
 
     # ---------------------------------------------------------------- shape
     @property
@@ -103,8 +114,7 @@ class CliffMap:
 
     def n_active_components(self) -> int:
         """Number of used component slots (of the point map, or of the posterior mean)."""
-        mask = self.mask[0] if self.is_posterior else self.mask
-        return int(np.asarray(mask).sum())
+        return int(np.asarray(self.fitted().mixture_draws()[3][0]).sum())
 
     def mixture_draws(self) -> tuple[jax.Array, jax.Array, jax.Array, jax.Array]:
         """(weights, means, covs, mask) with a leading draw axis: (D, L, K, ...), or (1, L, K, ...) for a point map."""
@@ -128,11 +138,25 @@ class CliffMap:
         return dataclasses.replace(
             self, centres=on(self.centres), weights=at(self.weights), means=at(self.means), covs=at(self.covs),
             mask=at(self.mask), observation_ratio=on(self.observation_ratio), motion_ratio=on(self.motion_ratio),
-            counts=on(self.counts),
+            counts=on(self.counts), prior_only=None if self.prior_only is None else on(self.prior_only),
         )
 
+    def fitted(self) -> CliffMap:
+        """The map without its prior-only slots (``prior_only``): out of the mask, weight 0, each draw's remaining
+        weights renormalised; ``prior_only=None``. A location whose every slot is prior-only is left with no
+        component (mask all False, weights 0), like a point map's empty location. Without such slots: itself."""
+        if self.prior_only is None:
+            return self
+        mask = jnp.asarray(self.mask, bool) & ~jnp.asarray(self.prior_only, bool)
+        w = jnp.where(mask, self.weights, 0.0)
+        total = w.sum(-1, keepdims=True)
+        w = w / jnp.where(total > 0, total, 1.0)
+        return dataclasses.replace(self, weights=w, mask=mask, prior_only=None)
+
     def posterior_mean(self) -> CliffMap:
-        """Point map from the draws: circular mean of θ, arithmetic mean of the rest (a point map: itself)."""
+        """Point map from the draws: circular mean of θ, arithmetic mean of the rest (a point map: itself), of the
+        fitted components only (:meth:`fitted`: prior-only slots have no meaningful mean and are left out)."""
+        self = self.fitted()
         if not self.is_posterior:
             return self
         theta = self.means[..., 0]
@@ -326,7 +350,8 @@ def _log_prob_at(weights, means, covs, mask, theta, rho, idx):
 
 jax.tree_util.register_dataclass(
     CliffMap,
-    data_fields=["centres", "weights", "means", "covs", "mask", "observation_ratio", "motion_ratio", "counts"],
+    data_fields=["centres", "weights", "means", "covs", "mask", "observation_ratio", "motion_ratio", "counts",
+                 "prior_only"],
     meta_fields=["resolution", "radius", "n_draws"],
 )
 

@@ -199,7 +199,8 @@ def write_csv(cmap: CliffMap, path: str | Path, *, map_format: str = "reference"
 def to_dataset(cmap: CliffMap):
     """The map as an ``xarray.Dataset`` with dims ``cell``, ``component`` (+ ``chain``, ``draw`` for posteriors).
 
-    Variables: ``weight``, ``theta``, ``rho``, ``cov`` (dims ``..., var, var2`` over (θ, ρ)), ``active``;
+    Variables: ``weight``, ``theta``, ``rho``, ``cov`` (dims ``..., var, var2`` over (θ, ρ)), ``active``
+    (+ ``prior_only`` (cell, component) where the map has prior-only slots);
     per cell: ``x``, ``y`` (coordinates), ``observation_ratio``, ``motion_ratio``, ``count``.
     """
     import xarray as xr
@@ -230,6 +231,9 @@ def to_dataset(cmap: CliffMap):
         },
         attrs={"resolution": cmap.resolution, "radius": cmap.radius, "units": "theta rad [0, 2pi), rho m/s, x/y m"},
     )
+    if cmap.prior_only is not None:  # a posterior map's slots drawn from their prior (CliffMap.prior_only)
+        ds["prior_only"] = (("cell", "component"), np.asarray(cmap.prior_only, bool))
+        ds["prior_only"].attrs["description"] = "active slot no observation supports: prior draws, not a component"
     return ds
 
 
@@ -253,6 +257,7 @@ def from_dataset(ds) -> CliffMap:
         resolution=float(ds.attrs.get("resolution", 1.0)),
         radius=float(ds.attrs.get("radius", 1.0)),
         n_draws=n_draws,
+        prior_only=to_device(np.asarray(ds["prior_only"]).astype(bool)) if "prior_only" in ds else None,
     )
 
 
@@ -269,6 +274,8 @@ def write(cmap: CliffMap, path: str | Path, *, map_format: str = "reference") ->
     elif path.suffix.lower() in (".nc", ".netcdf"):
         ds = to_dataset(cmap)
         ds["active"] = ds["active"].astype(np.int8)
+        if "prior_only" in ds:
+            ds["prior_only"] = ds["prior_only"].astype(np.int8)
         if stats is not None:
             from bayes_cliff.maps.mapstats import to_variables
 

@@ -94,7 +94,9 @@ def _kl_cells(p, q, ip, iq, key, n_samples: int, chunk: int = 256):
 def kl_divergence(p: CliffMap, q: CliffMap, key: jax.Array, *, n_samples: int = 4000):
     """Per-cell KL(p‖q), KL(q‖p) and their sum (symmetric, Jeffreys), with Monte Carlo standard errors.
 
-    Posterior maps are reduced to their posterior mean first. Returns an ``xarray.Dataset`` over dim
+    Posterior maps are reduced to their posterior mean first, of their fitted components (prior-only slots,
+    ``CliffMap.prior_only``, have no meaningful mean and are left out: the KL compares the flows both maps
+    fitted; the held-out score is where the prior-only mass counts). Returns an ``xarray.Dataset`` over dim
     ``cell`` (the union of both maps' cells) with coordinates ``x``, ``y`` [m] and ``coverage`` ("both",
     "p_only", "q_only"), and variables ``kl_pq``, ``kl_pq_se``, ``kl_qp``, ``kl_qp_se``, ``kl_sym``,
     ``kl_sym_se`` [nats]; KL values are NaN exactly where ``coverage != "both"`` (undefined there), so

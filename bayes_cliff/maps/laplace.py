@@ -27,7 +27,9 @@ Evidence is counted by people (``per_person``, :func:`effective_counts`): a cell
 its likelihood is raised to s = n_eff / n (n_eff = min(n, per_person · people)) in the precision, and by
 default each component's (μ, Σ) is drawn from its conditionally conjugate power posterior with n_eff,k =
 s · w_k N_c (:func:`conjugate_draws`): few people leave Σ near the prior's spread. ``empty_slots`` adds the
-slots the point map left empty with their posterior weight and prior (:func:`empty_slot_draws`).
+slots the point map left empty with their posterior weight and prior (:func:`empty_slot_draws`), flagged in
+``CliffMap.prior_only``: their mass is in the posterior predictive (score, coverage, cell densities), but
+posterior means, arrows, KL, rollouts and NUTS starts use the fitted components only (``CliffMap.fitted``).
 """
 
 from __future__ import annotations
@@ -79,7 +81,7 @@ def to_unconstrained(cmap: CliffMap):
     w = np.asarray(cmap.weights, np.float64)
     active = np.asarray(cmap.mask, bool) & (w > 0)
     ref = np.argmax(np.where(active, w, -1.0), axis=1)
-    eta = np.log(np.where(active, w, 1.0)) - np.log(w[np.arange(len(w)), ref])[:, None]
+    eta = np.log(np.where(active, w, 1.0)) - np.log(np.maximum(w[np.arange(len(w)), ref], 1e-300))[:, None]
     cov = np.asarray(cmap.covs, np.float64)
     cov, _ = repair_covariances(np.where(active[..., None, None], cov, np.eye(2)), floor=COV_FLOOR)
     l11 = np.sqrt(cov[..., 0, 0])
@@ -268,8 +270,7 @@ def t_scale(n_k, cov_df: float, key, num_draws: int) -> np.ndarray:
     """
     n_k = np.asarray(n_k, np.float64)
     d = np.maximum(cov_df + n_k - 3.0, 3.0)
-    chi2 = 2.0 * np.asarray(jax.random.gamma(key, jnp.asarray(d / 2.0, jnp.float32), (num_draws, *d.shape)),
-                            np.float64)
+    chi2 = 2.0 * _gamma(key, d / 2.0, (num_draws, *d.shape))
     return np.sqrt((cov_df + n_k + 3.0) / np.maximum(chi2, 1e-6))
 
 
@@ -308,12 +309,19 @@ def effective_counts(cells, per_person: float | None):
     return n_eff, n_eff / np.maximum(n, 1.0)
 
 
+def _gamma(key, a, shape) -> np.ndarray:
+    """Gamma(a, 1) draws (float64, ``shape``) from a NumPy generator seeded by the JAX ``key`` (the same key gives
+    the same draws; JAX's rejection sampler takes ~3 s per 700,000 draws on CPU, NumPy ~0.03 s)."""
+    rng = np.random.default_rng(np.asarray(jax.random.key_data(key)).ravel().tolist())
+    return rng.standard_gamma(np.broadcast_to(np.asarray(a, np.float64), shape))
+
+
 def _wishart_tril(key, df, shape):
     """Bartlett factors B (*shape, 2, 2) of a Wishart(df, I) in 2-D: B Bᵀ ~ W(df, I); ``df`` (*shape) > 1."""
     k1, k2, k3 = jax.random.split(key, 3)
-    df = jnp.asarray(df, jnp.float32)
-    c1 = 2.0 * jax.random.gamma(k1, df / 2.0, shape)
-    c2 = 2.0 * jax.random.gamma(k2, (df - 1.0) / 2.0, shape)
+    df = np.asarray(df, np.float64)
+    c1 = 2.0 * _gamma(k1, df / 2.0, shape)
+    c2 = 2.0 * _gamma(k2, (df - 1.0) / 2.0, shape)
     z = jax.random.normal(k3, shape)
     b = np.zeros((*shape, 2, 2))
     b[..., 0, 0], b[..., 1, 1], b[..., 1, 0] = np.sqrt(np.asarray(c1)), np.sqrt(np.asarray(c2)), np.asarray(z)
@@ -369,9 +377,8 @@ def empty_slot_draws(w, act, n_eff, priors: Priors, key):
     empty = ~act
     alpha = float(priors.dirichlet_alpha)
     ks = jax.random.split(key, 6)
-    block = np.asarray(jax.random.gamma(ks[0], jnp.asarray(n_eff + act.sum(1) * alpha, jnp.float32), (d, c)),
-                       np.float64)
-    g = np.asarray(jax.random.gamma(ks[1], alpha, (d, c, k)), np.float64) * empty[None]
+    block = _gamma(ks[0], np.asarray(n_eff, np.float64) + act.sum(1) * alpha, (d, c))
+    g = _gamma(ks[1], alpha, (d, c, k)) * empty[None]
     total = np.maximum(block + g.sum(-1), 1e-30)
     w_new = np.where(act[None], w * (block / total)[..., None], g / total[..., None])
     theta = np.asarray(jax.random.uniform(ks[2], (d, c, k), maxval=2 * np.pi), np.float64)
@@ -388,7 +395,7 @@ def empty_slot_draws(w, act, n_eff, priors: Priors, key):
 def fit_laplace(cells, init: CliffMap, priors: Priors | None = None, key: jax.Array | None = None, *,
                 num_draws: int = 100, newton_steps: int = 0, min_precision: float = 1.0, windings: int = 2,
                 student_t: bool = True, per_person: float | None = PER_PERSON, covariance: str = "conjugate",
-                empty_slots: bool = False,
+                empty_slots: bool = True,
                 row_length: int = 64, chunk: int = 256, progress: bool = True, return_info: bool = False):
     """Posterior CLiFF map (``num_draws`` draws) by a per-cell Laplace approximation at the MAP (module docstring).
 
@@ -410,9 +417,10 @@ def fit_laplace(cells, init: CliffMap, priors: Priors | None = None, key: jax.Ar
         posterior (:func:`conjugate_draws`), the weights from the Laplace normal; ``"laplace"``: all from the
         Laplace normal (μ widened by :func:`t_scale`).
     :param empty_slots: also draw the slots the point map left empty, with their posterior weight and their
-        prior (:func:`empty_slot_draws`): every slot is then in the mask (better held-out coverage where few
-        people were seen; off by default because posterior-mean maps, plots and ``diagnose`` read the mask as the
-        point map's components).
+        prior (:func:`empty_slot_draws`): every slot is then in the mask, and the added ones are flagged in the
+        map's ``prior_only`` (:class:`CliffMap`; NetCDF variable ``prior_only``). Better held-out scores and
+        coverage where few people were seen, chosen on a validation split (docs/bayesian-maps.md); False: the
+        fitted components only (what SBC and NUTS compare per component).
     :param chunk: rows of ``row_length`` observations per compiled Hessian call (memory ∝ chunk · (6K)²).
     """
     if key is None:
@@ -450,12 +458,14 @@ def fit_laplace(cells, init: CliffMap, priors: Priors | None = None, key: jax.Ar
         n_clip = int((np.asarray(active)[None] & (means[..., 1] < MIN_SPEED_DRAW)).sum())
         means[..., 1] = np.maximum(means[..., 1], MIN_SPEED_DRAW)
     act = np.broadcast_to(np.asarray(active), w.shape)
+    prior_only = None
     if empty_slots and not np.asarray(active).all():
         n_eff, _ = effective_counts(cells, per_person)
         w, m_e, c_e, empty = empty_slot_draws(w, active, n_eff, priors, k_empty)
         means = np.where(empty[None, ..., None], m_e, means)
         covs = np.where(empty[None, ..., None, None], c_e, covs)
         act = np.broadcast_to(np.asarray(active) | empty, w.shape)
+        prior_only = jnp.asarray(empty)
     covs, _ = repair_covariances(covs, act)
     info = LaplaceInfo(cells.n_cells, int(newton_steps), int(dec[2].sum()), int(dec[3].sum()), n_clip, gain,
                        time.perf_counter() - t0)
@@ -469,5 +479,5 @@ def fit_laplace(cells, init: CliffMap, priors: Priors | None = None, key: jax.Ar
     post = CliffMap(centres=f32(point.centres), weights=f32(w), means=f32(means), covs=f32(covs), mask=jnp.asarray(act),
                     observation_ratio=f32(point.observation_ratio), motion_ratio=f32(point.motion_ratio),
                     counts=jnp.asarray(point.counts, jnp.int32), resolution=init.resolution, radius=init.radius,
-                    n_draws=int(num_draws))
+                    n_draws=int(num_draws), prior_only=prior_only)
     return (post, info) if return_info else post

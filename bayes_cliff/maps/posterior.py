@@ -126,7 +126,9 @@ def posterior_datatree(posterior_map: CliffMap):
     Group ``posterior``: ``weight``, ``theta`` (centred, see the module docstring) [rad], ``rho`` [m/s],
     ``cov`` (var, var2 over (θ, ρ)), dims (chain = 1, draw, cell, component[, var, var2]) with coords x, y [m]
     per cell. Group ``constant_data``: ``active`` (cell, component), ``observation_ratio``, ``motion_ratio``,
-    ``count``. ``arviz.summary(dt)`` gives circular-correct statistics of the headings.
+    ``count``, and ``prior_only`` (cell, component) where the map has prior-only slots (their draws are prior
+    draws: summaries of the fitted components are ``active & ~prior_only``, or use ``posterior_map.fitted()``).
+    ``arviz.summary(dt)`` gives circular-correct statistics of the headings.
     """
     import xarray as xr
 
@@ -142,6 +144,8 @@ def posterior_datatree(posterior_map: CliffMap):
         {"active": ds["active"].isel(chain=0, draw=0, drop=True), "observation_ratio": ds["observation_ratio"],
          "motion_ratio": ds["motion_ratio"], "count": ds["count"]},
     )
+    if "prior_only" in ds:
+        const["prior_only"] = ds["prior_only"]
     return xr.DataTree.from_dict({"posterior": post, "constant_data": const}, name="posterior_map")
 
 

@@ -47,7 +47,8 @@ def score(cmap: CliffMap, trajectories, *, radius: float | None = None, min_spee
     Held-out observations are the moving samples (speed >= ``min_speed`` [m/s]; the map models only those).
     An observation is *covered* when a map location lies within ``radius`` [m] (default: the map's radius);
     it is scored under the nearest such location's mixture. A posterior map scores the posterior predictive
-    (log of the density averaged over draws).
+    (log of the density averaged over draws), prior-only slots (``CliffMap.prior_only``) included: their mass is
+    the posterior's allowance for flows the training data did not show.
 
     :returns: a dict: ``loglik_mean`` [nats per covered observation, density per (rad · m/s)], ``n_obs`` (covered
         observations), ``covered_share`` (n_obs / moving observations), ``n_total`` (moving observations),

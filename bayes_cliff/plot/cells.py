@@ -1,7 +1,9 @@
 """The single-cell figure: one location's SWGMM as a density over (θ, ρ), as a heat image or painted on the
 (θ, ρ) cylinder in 3-D, with that location's observations on top.
 
-A posterior map is drawn as its posterior predictive density (the mean density over draws).
+A posterior map is drawn as its posterior predictive density (the mean density over draws): the mass of its
+prior-only slots (``CliffMap.prior_only``, flows no observation showed) is in that density and its share is in the
+title, but only the fitted components get a cross (:meth:`~bayes_cliff.maps.cliffmap.CliffMap.posterior_mean`).
 """
 
 from __future__ import annotations
@@ -45,6 +47,15 @@ def cell_density(cmap, location_index: int, theta, rho, *, max_draws: int = 50):
     return total / len(draws)
 
 
+def prior_only_share(cmap, location_index: int) -> float:
+    """Posterior mean weight of location ``location_index``'s prior-only slots (0 for a map without any)."""
+    if getattr(cmap, "prior_only", None) is None:
+        return 0.0
+    po = np.asarray(cmap.prior_only[int(location_index)], bool)
+    w = np.asarray(cmap.mixture_draws()[0][:, int(location_index)], np.float64)
+    return float(w[:, po].sum(-1).mean()) if po.any() else 0.0
+
+
 class CellPicture(NamedTuple):
     """What both kinds of the cell figure draw: the density grid, the components and the observations."""
 
@@ -79,6 +90,9 @@ def _picture(cmap, i: int, obs, rho_max, resolution, max_points) -> CellPicture:
     dens = cell_density(cmap, i, *np.meshgrid(theta, rho))
     x, y = np.asarray(point.centres[i], np.float64)
     title = f"location {i} at ({x:.1f}, {y:.1f}) m" + (f", {len(obs)} observations" if obs is not None else "")
+    share = prior_only_share(cmap, i)
+    if share > 0:
+        title += f", prior-only mass {share:.2f}"
     norm = mpl.colors.PowerNorm(0.5, 0, dens.max() if dens.max() > 0 else 1.0)  # √: wide components stay visible
     if obs is not None and len(obs) > max_points:  # an even subsample keeps the picture readable
         obs = obs[np.linspace(0, len(obs) - 1, max_points).round().astype(int)]

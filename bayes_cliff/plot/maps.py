@@ -1,7 +1,9 @@
 """The map figure: one arrow per mixture component at its location (direction = mean heading, length ∝ mean
 speed, colour = heading on a cyclic colour map with a compass key, opacity = weight), over a background.
 
-A posterior map (with a draw axis) is drawn from its posterior mean. Safe under the Agg backend.
+A posterior map (with a draw axis) is drawn from its posterior mean, i.e. its fitted components only: slots drawn
+from their prior (``CliffMap.prior_only``) carry predictive mass but no flow, and get no arrow. Safe under the Agg
+backend.
 """
 
 from __future__ import annotations
@@ -67,7 +69,8 @@ def map(  # noqa: A001 - the public name is bayes_cliff.plot.map
 ):
     """Draw a CLiFF map: one arrow per component at its location.
 
-    :param cmap: a :class:`~bayes_cliff.maps.cliffmap.CliffMap` (a posterior map is drawn from its posterior mean).
+    :param cmap: a :class:`~bayes_cliff.maps.cliffmap.CliffMap` (a posterior map is drawn from its posterior mean;
+        prior-only slots are not drawn).
     :param background: ``bayes_cliff.data.readers.Background`` (image, extent [m]) or ``None``.
     :param min_weight: components lighter than this are not drawn.
     :param scale: arrow length per speed [m per m/s]; default: 0.9 grid spacings for the 95th-percentile speed.

@@ -100,7 +100,8 @@ def prepare_map(cmap: CliffMap, radius_sq: float, select: str = "ratio", *, pad:
         raise ValueError(f"select must be one of {SELECT_RULES}, got {select!r}")
     if not (math.isfinite(radius_sq) and radius_sq > 0):
         raise ValueError(f"radius_sq must be a positive number of m², got {radius_sq}")
-    weights, means, covs, mask = (np.asarray(a) for a in cmap.mixture_draws())  # (D, L, K, ...); a point map: D = 1
+    # (D, L, K, ...); a point map: D = 1. Rollouts follow fitted flows: prior-only slots (CliffMap.prior_only) left out
+    weights, means, covs, mask = (np.asarray(a) for a in cmap.fitted().mixture_draws())
     d, n_loc, k = weights.shape
     weights = np.where(mask, weights, 0.0).astype(np.float64)
     total = weights.sum(-1, keepdims=True)

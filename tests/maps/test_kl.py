@@ -122,3 +122,17 @@ def test_a_wide_tolerance_pairs_nearest_first_and_never_one_cell_twice():
     h = _at(xs.ravel() + 0.1, ys.ravel() - 0.1)
     bp, bq, op, oq = kl.match_cells(g, h, tol=1.5)
     assert (bp == bq).all() and len(bp) == 30 and len(op) == len(oq) == 0
+
+
+def test_prior_only_slots_are_left_out_of_the_kl():
+    """KL compares the fitted flows (posterior means of the fitted components): a posterior map with prior-only
+    slots gives the same KL as the map without them, and KL(p‖p) stays 0."""
+    from tests.maps.test_posterior import prior_only_map
+
+    post = prior_only_map()
+    q = _single([[0.0, 0.0], [1.0, 0.0]], [[0.6, 1.1], [3.2, 1.2]], [S1, S2])
+    key = jax.random.key(4)
+    a, b = kl.kl_divergence(post, q, key, n_samples=500), kl.kl_divergence(post.fitted(), q, key, n_samples=500)
+    np.testing.assert_allclose(a["kl_sym"].values, b["kl_sym"].values, rtol=1e-6)
+    assert np.isfinite(a["kl_sym"].values).all()
+    np.testing.assert_allclose(kl.kl_divergence(post, post, key, n_samples=200)["kl_sym"].values, 0.0, atol=1e-6)

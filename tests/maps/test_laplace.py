@@ -52,7 +52,10 @@ def test_one_component_cells_match_the_conjugate_posterior(laplace_fit, svi_prob
 def test_labels_and_mask_are_the_point_maps(laplace_fit, svi_problem):
     post, _ = laplace_fit
     _, init, _, _ = svi_problem
-    np.testing.assert_array_equal(np.asarray(post.mask[0]), np.asarray(init.mask))
+    np.testing.assert_array_equal(np.asarray(post.fitted().mask[0]), np.asarray(init.mask))
+    # by default the point map's empty slots are in the mask, flagged prior-only (mass, not components)
+    np.testing.assert_array_equal(np.asarray(post.prior_only), ~np.asarray(init.mask))
+    assert np.asarray(post.mask).all() and post.n_active_components() == init.n_active_components()
     d = np.angle(np.exp(1j * (np.asarray(post.means[..., 0]) - np.asarray(init.means[..., 0])[None])))
     act = np.asarray(init.mask)
     assert np.abs(d[:, act]).max() < 1.5  # every draw near its own component (the two are 3 rad apart)
@@ -166,6 +169,8 @@ def test_empty_slots_keep_the_prior_mass_that_few_people_leave():
     post = fit_laplace(cells, em, priors, jax.random.key(3), num_draws=4000, per_person=1.0, empty_slots=True,
                        progress=False)
     assert np.asarray(post.mask).all()
+    np.testing.assert_array_equal(np.asarray(post.prior_only), [[False, True, True]])  # flagged, not fitted
+    assert post.n_active_components() == 1 and np.asarray(post.posterior_mean().mask).tolist() == [[True, False, False]]
     w = np.asarray(post.weights)
     want = 2 * priors.dirichlet_alpha / (2.0 + 3 * priors.dirichlet_alpha)  # n_eff = 2 people
     assert w[:, 0, 1:].sum(-1).mean() == pytest.approx(want, rel=0.05)
@@ -174,3 +179,31 @@ def test_empty_slots_keep_the_prior_mass_that_few_people_leave():
     assert abs(np.mean(np.exp(1j * th))) < 0.05  # uniform on the circle
     for a in (post.weights, post.means, post.covs):
         assert np.isfinite(np.asarray(a)).all()
+
+
+@pytest.mark.slow
+def test_cells_with_every_slot_empty_or_one_observation_write_no_nan(tmp_path):
+    """Bad cells with empty slots on: one observation, three identical ones, and a location the point map left
+    without any component (every slot from the prior). Draws are finite, the NetCDF file has no NaN, the empty
+    location has no fitted component (but prior mass: a finite density)."""
+    from bayes_cliff.maps.em import fit_em
+    from bayes_cliff.maps.io import read, write
+
+    vals = [np.array([[2.0, 1.0]]), np.tile([[1.0, 1.2]], (3, 1)), np.array([[4.0, 0.8], [4.1, 0.9]])]
+    counts = np.array([len(v) for v in vals])
+    cells = RaggedCells(centres=np.c_[np.arange(3.0), np.zeros(3)], values=np.concatenate(vals).astype(np.float32),
+                        offsets=np.r_[0, np.cumsum(counts)], counts=counts, observation_ratio=np.ones(3),
+                        motion_ratio=np.ones(3), resolution=1.0, radius=1.0, people=np.array([1, 1, 2]))
+    priors = dataclasses.replace(PRIORS, n_components=3)
+    em = fit_em(cells, priors, jax.random.key(0), progress=False)
+    em = dataclasses.replace(em, mask=em.mask.at[2].set(False), weights=em.weights.at[2].set(0.0))
+    post = fit_laplace(cells, em, priors, jax.random.key(1), num_draws=30, empty_slots=True, progress=False)
+    for a in (post.weights, post.means, post.covs):
+        assert np.isfinite(np.asarray(a)).all()
+    assert np.asarray(post.prior_only)[2].all() and not np.asarray(post.fitted().mask)[:, 2].any()
+    write(post, tmp_path / "bad.nc")
+    back = read(tmp_path / "bad.nc")
+    for a in (back.weights, back.means, back.covs):
+        assert np.isfinite(np.asarray(a)).all()
+    lp = np.asarray(back.log_prob(np.array([2.0, 1.0, 0.3]), np.array([1.0, 1.2, 1.5]), np.arange(3)))
+    assert np.isfinite(lp).all()

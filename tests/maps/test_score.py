@@ -81,3 +81,19 @@ def test_netcdf_map_with_an_indefinite_covariance_is_repaired_on_read(tmp_path):
     assert np.linalg.eigvalsh(np.asarray(back.covs, np.float64)).min() > 0
     res = score(back, _observations(), radius=0.5)
     assert np.isfinite(res["loglik_mean"])
+
+
+def test_prior_only_slots_keep_their_mass_in_the_score():
+    """A posterior map's prior-only slots count in its posterior predictive: the score is that of all slots, and
+    an observation along no fitted flow scores much better than under the fitted components alone."""
+    from tests.maps.test_posterior import prior_only_map
+
+    post = prior_only_map()
+    obs = {"x": np.array([0.0, 0.1, 1.0]), "y": np.zeros(3), "heading": np.array([3.0, 0.5, 1.0]),
+           "speed": np.full(3, 1.2)}
+    res = score(post, obs, radius=0.4, return_logliks=True)
+    want = np.asarray(post.log_prob(obs["heading"], obs["speed"], np.array([0, 0, 1])), np.float64)
+    np.testing.assert_allclose(res["logliks"], want, rtol=1e-6)
+    fitted = score(post.fitted(), obs, radius=0.4, return_logliks=True)["logliks"]
+    assert res["logliks"][0] > fitted[0] + 5 and res["logliks"][2] > fitted[2] + 5
+    assert res["logliks"][1] == pytest.approx(fitted[1] + np.log(0.8), abs=0.05)  # on the flow: its weight 0.8

@@ -70,3 +70,22 @@ def test_cell_rejects_unknown_kind_and_bad_data(small_map):
         plot.cell(small_map[0], 0, kind="polar")
     with pytest.raises(ValueError, match=r"\(N, 2\)"):
         plot.cell(small_map[0], 0, data=np.zeros((3, 3)))
+
+
+def test_prior_only_slots_are_density_without_a_cross(small_map):
+    """A prior-only slot's mass is in the cell's predictive density (and its share in the title), but only the
+    fitted components get a cross."""
+    import dataclasses
+
+    import jax.numpy as jnp
+
+    _, post = small_map
+    flagged = dataclasses.replace(post, prior_only=jnp.zeros((post.n_locations, 2), bool).at[:, 1].set(True))
+    ax = plot.cell(flagged, 3, resolution=(61, 41), rho_max=2.0)
+    tt, rr = np.meshgrid(np.linspace(0, TWO_PI, 61), np.linspace(0, 2.0, 41))
+    np.testing.assert_allclose(ax.collections[0].get_array().reshape(41, 61), plot.cell_density(post, 3, tt, rr),
+                               rtol=1e-6)
+    crosses = [line for line in ax.lines if line.get_marker() == "+"]
+    assert len(crosses) == 1 and [t.get_text() for t in ax.texts] == ["w = 1.00"]
+    assert "prior-only mass 0.30" in ax.get_title()
+    assert plot.prior_only_share(post, 3) == 0.0

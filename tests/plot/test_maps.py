@@ -74,3 +74,17 @@ def test_published_atc_map_over_its_background(data_dir):
     ax = plot.map(cmap, background=bg)
     assert len(ax.collections[0].get_offsets()) > 2000
     assert ax.images[0].get_array().ndim == 2  # the colour floor plan drawn grey
+
+
+def test_prior_only_slots_get_no_arrow(small_map):
+    """Slots flagged prior-only (a posterior's empty slots) are mass, not flows: no arrow, not counted."""
+    import dataclasses
+
+    import jax.numpy as jnp
+
+    _, post = small_map
+    n = post.n_locations
+    flagged = dataclasses.replace(post, prior_only=jnp.zeros((n, 2), bool).at[:, 1].set(True))
+    ax = plot.map(flagged, min_weight=0.0)
+    assert len(ax.collections[0].get_offsets()) == n and f"{n} components" in ax.get_title()
+    plt.close(ax.figure)
