@@ -136,8 +136,8 @@ def rollout_loop_lasting(rng: np.random.Generator, xy0, speed0, heading0, cmap: 
     """The default mode's rollout (:func:`bayes_cliff.prediction.rollout.lasting_step`) one person, step and
     particle at a time: ``par`` has the :class:`~bayes_cliff.prediction.rollout.Lasting` fields as floats
     (``speed_pull`` and ``memory`` per step) plus ``component``, ``tries``, ``resample`` (and optionally
-    ``keep_speed``, ``resp_temp``, ``blend_rate``). Same outputs as :func:`rollout`; the same distribution, not the
-    same draws (numpy's sampler)."""
+    ``keep_speed``, ``resp_temp``, ``blend_rate``, ``pace_mean``, ``follow_share``, ``follow_beta``). Same outputs as
+    :func:`rollout`; the same distribution, not the same draws (numpy's sampler)."""
     from bayes_cliff.prediction.rollout import PACE_MAX
 
     centres, ratio, weights, means, tril = _map_arrays(cmap)
@@ -145,11 +145,15 @@ def rollout_loop_lasting(rng: np.random.Generator, xy0, speed0, heading0, cmap: 
     xy0, speed0, heading0 = (np.asarray(a, np.float64) for a in (xy0, speed0, heading0))
     out = {k: np.zeros((len(speed0), samples, n_steps)) for k in ("x", "y", "heading")}
     out["alive"] = np.zeros((len(speed0), samples, n_steps), bool)
+    # the map followers: the last round(follow_share · samples) samples of every person blend with follow_beta
+    follower = np.arange(samples) >= samples - round(par.get("follow_share", 0.0) * samples)
+    betas = np.where(follower, par.get("follow_beta", 0.0), beta)
+    follower = betas != beta
     for i in range(len(speed0)):
         pos = np.repeat(xy0[i][None], samples, 0)
         last, heading, alive = pos.copy(), np.full(samples, heading0[i] % TWO_PI), np.ones(samples, bool)
-        speed = np.array([speed0[i] * min(max(1 + par["pace_sd"] * rng.standard_normal(), 0.0), PACE_MAX)
-                          for _ in range(samples)])
+        pace = par.get("pace_mean", 1.0) + par["pace_sd"] * rng.standard_normal(samples)
+        speed = speed0[i] * np.clip(pace, 0.0, PACE_MAX)
         z = rng.standard_normal((samples, 2))
         for k in range(n_steps):
             nxt, stays = pos.copy(), np.zeros(samples, bool)
@@ -162,7 +166,7 @@ def rollout_loop_lasting(rng: np.random.Generator, xy0, speed0, heading0, cmap: 
                 first = None
                 for r in range(par["tries"]):
                     h, sp, zc = _lasting_candidate(rng, weights[d, loc], means[d, loc], tril[d, loc], heading[s],
-                                                   speed[s], z[s], beta=beta, dt=dt, par=par, r=r)
+                                                   speed[s], z[s], beta=betas[s], dt=dt, par=par, r=r)
                     cand = pos[s] + sp * np.array([math.cos(h), math.sin(h)]) * dt
                     first = first or (h, sp, zc)
                     if on_map(cand):
@@ -171,7 +175,8 @@ def rollout_loop_lasting(rng: np.random.Generator, xy0, speed0, heading0, cmap: 
                 heading[s], speed[s], z[s] = first
             if par["resample"] and stays.any():
                 for s in np.flatnonzero(alive & ~stays):  # resample from the survivors (their new states)
-                    j = rng.choice(np.flatnonzero(stays))
+                    own = stays & (follower == follower[s])  # of its own stratum when it has survivors
+                    j = rng.choice(np.flatnonzero(own if own.any() else stays))
                     nxt[s], heading[s], z[s] = nxt[j], heading[j], z[j]
                     speed[s] = speed[s] if par.get("keep_speed", False) else speed[j]
             last = np.where(alive[:, None], pos, last)

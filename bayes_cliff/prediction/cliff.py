@@ -39,7 +39,10 @@ def cliff_attrs(cmap, s: PredictSettings, rules: Rules) -> tuple[dict, float]:
         attrs.update(component=rules.component, resample=bool(rules.resample), speed_pull=float(s.speed_pull),
                      heading_sd=float(s.heading_sd), speed_sd=float(s.speed_sd), pace_sd=float(s.pace_sd),
                      search_sd=float(s.search_sd), memory_s=float(s.memory_s), tries=int(s.tries),
-                     resp_temp=float(s.resp_temp), blend_s=float(s.blend_s), keep_speed=bool(rules.keep_speed))
+                     resp_temp=float(s.resp_temp), blend_s=float(s.blend_s),
+                     pace_mean=float(s.pace_mean),
+                     follow_share=float(s.follow_share),
+                     follow_beta=float(s.follow_beta), keep_speed=bool(rules.keep_speed))
     return attrs, radius_sq
 
 
@@ -53,9 +56,11 @@ def lasting_of(s: PredictSettings, rules: Rules) -> Lasting | None:
                    speed_sd=jnp.float32(s.speed_sd), pace_sd=jnp.float32(s.pace_sd),
                    search_sd=jnp.float32(s.search_sd), memory=jnp.float32(memory),
                    resp_temp=jnp.float32(s.resp_temp),
+                   pace_mean=jnp.float32(s.pace_mean),
+                   follow_share=jnp.float32(s.follow_share), follow_beta=jnp.float32(s.follow_beta),
                    blend_rate=jnp.float32(float(s.dt) / float(s.blend_s) if s.blend_s > 0 else 1.0),
                    component=rules.component, tries=int(s.tries), resample=bool(rules.resample),
-                   keep_speed=bool(rules.keep_speed))
+                   keep_speed=bool(rules.keep_speed), followers=bool(s.follow_share > 0))
 
 
 def predict_cliff(cmap, st: Starts, s: PredictSettings, rules: Rules, attrs: dict, *, key: jax.Array | None,

@@ -190,8 +190,10 @@ class Lasting:
         heading_sd: () [rad/√s] standard deviation of a Gaussian turn added to the blended heading each step
             (site ``"turn"``), scaled by √Δt.
         pace_sd: () spread of each particle's pace: its start speed is multiplied once by
-            clip(1 + pace_sd · z, 0, :data:`PACE_MAX`), z ~ N(0, 1) (site ``"pace"``): people keep their own,
-            uncertain, speed.
+            clip(pace_mean + pace_sd · z, 0, :data:`PACE_MAX`), z ~ N(0, 1) (site ``"pace"``): people keep their
+            own, uncertain, speed.
+        pace_mean: () mean of that pace factor: a speed-bias correction (the people's future path speed over
+            their observed speed; 1: none).
         speed_sd: () [m/s/√s] standard deviation of a Gaussian change of speed each step (site ``"accel"``), scaled
             by √Δt; the speed is floored at 0 (a person may slow down to a stop and walk on).
         component: ``"weight"`` (the reference: Categorical by weight) or ``"responsibility"`` (the posterior
@@ -212,6 +214,11 @@ class Lasting:
             person that stays (site ``"ancestor"``: sequential Monte Carlo resampling from the survivors) (static).
         keep_speed: a resampled particle takes its sibling's position, heading and deviation but keeps its own
             speed (its pace), so that resampling does not collapse the spread of paces along the track (static).
+        follow_share, follow_beta: () the last round(follow_share · samples) samples of every person are map
+            followers: they blend their heading with sharpness ``follow_beta`` instead of β (0: the map's heading
+            taken whole) and are resampled from the followers (:func:`particle_beta`, :func:`_ancestors`).
+        followers: whether there are followers at all (static; False: follow_share and follow_beta unread, and
+            the step compiles without them).
     """
 
     speed_pull: jax.Array
@@ -222,15 +229,21 @@ class Lasting:
     memory: jax.Array = 0.0
     resp_temp: jax.Array = 1.0
     blend_rate: jax.Array = 1.0
+    pace_mean: jax.Array = 1.0
+    follow_share: jax.Array = 0.0
+    follow_beta: jax.Array = 0.0
     component: str = "responsibility"
     tries: int = 4
     resample: bool = True
     keep_speed: bool = False
+    followers: bool = False
 
 
 jax.tree_util.register_dataclass(Lasting, data_fields=["speed_pull", "heading_sd", "speed_sd", "pace_sd",
-                                                                  "search_sd", "memory", "resp_temp", "blend_rate"],
-                                 meta_fields=["component", "tries", "resample", "keep_speed"])
+                                                                  "search_sd", "memory", "resp_temp", "blend_rate",
+                                                                  "pace_mean",
+                                                                  "follow_share", "follow_beta"],
+                                 meta_fields=["component", "tries", "resample", "keep_speed", "followers"])
 
 
 def _responsibility_logits(rmap: RolloutMap, row, heading, speed, temp=1.0):
@@ -264,18 +277,32 @@ class InverseCdfCategorical(dist.CategoricalLogits):
         return (jnp.broadcast_to(c, shape + c.shape[-1:]) < u).sum(-1).astype(jnp.int32)
 
 
-def _ancestors(stays, samples: int):
+def _ancestors(stays, samples: int, stratum=None):
     """Site ``"ancestor"``: for each particle, a random particle of the same person (groups of ``samples``) among
-    those that ``stay``; returns (flat index (N,), whether the person had a survivor (N,))."""
+    those that ``stay``; returns (flat index (N,), whether the person had a survivor (N,)).
+
+    ``stratum`` (N,) int (optional): a particle draws only from the survivors of its own stratum (the map followers
+    from the followers, :func:`particle_beta`), and from every survivor of its person when its stratum has none."""
     n = stays.shape[0]
     g = stays.reshape(-1, samples)
     has = g.any(-1, keepdims=True)
-    logits = jnp.where(g[:, None, :], 0.0, -jnp.inf)
+    ok = jnp.broadcast_to(g[:, None, :], (g.shape[0], samples, samples))
+    if stratum is not None:
+        st = stratum.reshape(-1, samples)
+        own = ok & (st[:, :, None] == st[:, None, :])
+        ok = jnp.where(own.any(-1, keepdims=True), own, ok)
+    logits = jnp.where(ok, 0.0, -jnp.inf)
     logits = jnp.where(has[:, :, None], logits, 0.0)
-    logits = jnp.broadcast_to(logits, (g.shape[0], samples, samples)).reshape(n, samples)
-    j = numpyro.sample("ancestor", InverseCdfCategorical(logits=logits))
+    j = numpyro.sample("ancestor", InverseCdfCategorical(logits=logits.reshape(n, samples)))
     base = (jnp.arange(n) // samples) * samples
     return base + j, jnp.repeat(has[:, 0], samples)
+
+
+def particle_beta(par: Lasting, beta, n: int, samples: int):
+    """(N,) heading-blend sharpness of each particle [1/rad²]: the last round(``follow_share`` · samples) samples
+    of every person (stratified: the same count for everyone) use ``follow_beta``, the others ``beta``."""
+    followers = jnp.round(par.follow_share * samples)
+    return jnp.where(jnp.arange(n) % samples >= samples - followers, par.follow_beta, beta)
 
 
 def lasting_step(rmap: RolloutMap, par: Lasting, carry, draw, *, dt, beta, samples: int):
@@ -320,7 +347,8 @@ def lasting_step(rmap: RolloutMap, par: Lasting, carry, draw, *, dt, beta, sampl
             accel = numpyro.sample("accel", dist.Normal(0.0, 1.0)) * par.speed_sd * jnp.sqrt(dt)
         cand_z = par.memory * z + jnp.sqrt(1.0 - par.memory**2) * eps  # (R, N, 2)
         v = mean + jnp.einsum("...ij,...j->...i", tril, cand_z)
-        blended, _ = blend_heading(heading, wrap_positive(v[..., 0]), beta, par.blend_rate)
+        beta_p = particle_beta(par, beta, n, samples) if par.followers else beta
+        blended, _ = blend_heading(heading, wrap_positive(v[..., 0]), beta_p, par.blend_rate)
         cand_heading = wrap_positive(blended + turn)
         cand_heading = jnp.where((cand_heading >= TWO_PI) | (cand_heading <= 0), 0.0, cand_heading)
         cand_speed = jnp.maximum(speed + par.speed_pull * (jnp.maximum(v[..., 1], 0.0) - speed) + accel, 0.0)
@@ -340,7 +368,7 @@ def lasting_step(rmap: RolloutMap, par: Lasting, carry, draw, *, dt, beta, sampl
         new_z = (pick[..., None] * cand_z).sum(0)
         stays = alive_now & ok.any(0)
         if par.resample:
-            anc, has = _ancestors(stays, samples)
+            anc, has = _ancestors(stays, samples, (beta_p != beta) if par.followers else None)
             take = alive_now & ~stays & has
             nxt = jnp.where(take[:, None], nxt[anc], nxt)
             new_heading = jnp.where(take, new_heading[anc], new_heading)
@@ -432,7 +460,7 @@ def cliff_program(xy0, speed0, heading0, draw, rmap: RolloutMap | None, *, n_ste
         with numpyro.plate("particle", n):
             z = numpyro.sample("pace", dist.Normal(0.0, 1.0))
             z0 = numpyro.sample("z0", dist.Normal(0.0, 1.0).expand([2]).to_event(1))
-        speed0 = speed0 * jnp.clip(1.0 + lasting.pace_sd * z, 0.0, PACE_MAX)
+        speed0 = speed0 * jnp.clip(lasting.pace_mean + lasting.pace_sd * z, 0.0, PACE_MAX)
     init = (xy0, xy0, heading0, speed0, jnp.ones(n, bool))
     if rmap is not None and lasting is not None:
         init = init + (z0, *select_location(rmap, xy0))

@@ -64,13 +64,15 @@ class PredictSettings:
     when a point is less than ``standing_distance`` [m] from the point ``standing_window`` samples later.
     Only the default mode's step reads ``speed_pull`` (share of the way toward the map's speed per second, in
     [0, 1]; per step 1 − (1 − speed_pull)^Δt), ``heading_sd`` [rad/√s] (turn noise), ``speed_sd`` [m/s/√s]
-    (speed noise), ``pace_sd`` (spread of a particle's speed factor), ``search_sd`` [rad] (extra turn of the
-    later tries), ``memory_s`` [s] (memory time of a particle's deviation from its component; 0: none), ``resp_temp``
-    (temperature of the component responsibilities, ≥ 1; 1: the posterior responsibility), ``blend_s`` [s] (the
-    time the heading blend's λ = exp(−β Δ²) is defined for: a step of Δt blends 1 − (1 − λ)^(Δt / blend_s); 0: per
-    step, as the reference) and
-    ``tries`` (draws per particle and step kept on the map); the defaults are the values picked on the ATC
-    validation split (docs/prediction-modes.md).
+    (speed noise), ``pace_sd`` (spread of a particle's speed factor), ``pace_mean`` (its mean: a speed-bias
+    correction, the people's future pace over their observed speed), ``follow_share`` (share of each person's
+    samples, in [0, 1], that blend their heading with ``follow_beta`` [1/rad²] instead of β: map followers; 0: none),
+    ``search_sd`` [rad] (extra turn of the later tries), ``memory_s`` [s] (memory time of a particle's deviation
+    from its component; 0: none), ``resp_temp`` (temperature of the component responsibilities, ≥ 1; 1: the
+    posterior responsibility), ``blend_s`` [s] (the time the heading blend's λ = exp(−β Δ²) is defined for: a step
+    of Δt blends 1 − (1 − λ)^(Δt / blend_s); 0: per step, as the reference) and ``tries`` (draws per particle and
+    step kept on the map); the defaults are the values picked on the ATC validation split
+    (docs/prediction-modes.md, fifth round; ``models/thor.toml`` keeps the fourth round's speed rule).
     ``reference`` ignores them."""
 
     observe: int | None = 8
@@ -84,14 +86,17 @@ class PredictSettings:
     report_horizons: tuple[float, ...] | None = None
     standing_distance: float = 1.0
     standing_window: int = 10
-    speed_pull: float = 0.02
+    speed_pull: float = 0.0
     heading_sd: float = 0.05
-    speed_sd: float = 0.05
-    pace_sd: float = 0.125
+    speed_sd: float = 0.045
+    pace_sd: float = 0.1
     search_sd: float = 0.7
     memory_s: float = 0.0
     resp_temp: float = 1.0
     blend_s: float = 1.0
+    pace_mean: float = 1.04
+    follow_share: float = 0.0
+    follow_beta: float = 0.0
     tries: int = 8
 
 
@@ -251,10 +256,13 @@ def check_settings(s: PredictSettings) -> None:
         raise SettingsError(f"predict: speed_pull must be a number in [0, 1], got {s.speed_pull}")
     for name, low, unit in (("heading_sd", 0, " [rad/sqrt(s)]"), ("speed_sd", 0, " [m/s/sqrt(s)]"), ("pace_sd", 0, ""),
                             ("search_sd", 0, " [rad]"), ("memory_s", 0, " [s]"), ("resp_temp", 1, ""),
-                            ("blend_s", 0, " [s]")):
+                            ("blend_s", 0, " [s]"), ("pace_mean", 0, ""),
+                            ("follow_share", 0, ""), ("follow_beta", 0, " [1/rad^2]")):
         value = getattr(s, name)
         if not (isinstance(value, int | float) and math.isfinite(value) and value >= low):
             raise SettingsError(f"predict: {name} must be a finite number >= {low}{unit}, got {value}")
+    if s.follow_share > 1:
+        raise SettingsError(f"predict: follow_share must be a share in [0, 1], got {s.follow_share}")
     if not (isinstance(s.tries, numbers.Integral) and 1 <= s.tries <= 64):
         raise SettingsError(f"predict: tries must be an integer in 1..64, got {s.tries}")
     if not (isinstance(s.standing_window, numbers.Integral) and s.standing_window >= 1 and s.standing_distance >= 0):

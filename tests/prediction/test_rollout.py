@@ -304,7 +304,7 @@ def _loop_par(**kw):
 def _run_lasting(cmap, xy0, key, par):
     from bayes_cliff.prediction.rollout import Lasting
 
-    static = ("component", "tries", "resample", "keep_speed")
+    static = ("component", "tries", "resample", "keep_speed", "followers")
     fl = {k: jnp.float32(v) for k, v in par.items() if k not in static}
     lasting = Lasting(**fl, **{k: par[k] for k in static if k in par})
     xy0 = np.asarray(xy0, np.float32)
@@ -329,14 +329,17 @@ def test_default_step_loop_twin_exact_without_noise(field):
     assert lp["alive"].all() and np.isclose(lp["x"][0, :, -1], 10.0).all()  # 5, 6, ..., 10, then waits
 
 
-@pytest.mark.parametrize("extra", [{}, dict(keep_speed=True, resp_temp=2.0, blend_rate=0.4)])
+@pytest.mark.parametrize("extra", [{}, dict(keep_speed=True, resp_temp=2.0, blend_rate=0.4),
+                                   dict(keep_speed=True, speed_pull=0.0, pace_mean=1.2, follow_share=0.5,
+                                        follow_beta=0.0, followers=True)])
 def test_default_step_loop_twin_same_statistics_with_noise(field, extra):
     # noise on, near the field's edge: tries, the search turn and resampling all act; compare final positions
-    # (second case: resampled particles keep their own speed, flattened responsibilities, a per-second blend)
+    # (second case: resampled particles keep their own speed, flattened responsibilities, a per-second blend;
+    # third: no speed pull, a pace bias, half the samples map followers resampled within their stratum)
     from bayes_cliff.loops.rollout import rollout_loop_lasting
 
-    par = _loop_par(heading_sd=0.4, speed_sd=0.2, pace_sd=0.2, search_sd=0.8, speed_pull=0.1, **extra)
-    n = 40
+    par = _loop_par(**{**dict(heading_sd=0.4, speed_sd=0.2, pace_sd=0.2, search_sd=0.8, speed_pull=0.1), **extra})
+    n = 120 if "follow_share" in extra else 40  # the third case's lateral spread is heavy-tailed (edge searches)
     jx = [_run_lasting(field, [[6.0, 0.0]] * P, i, par) for i in range(n)]
     lp = rollout_loop_lasting(np.random.default_rng(1), [[6.0, 0.0]] * (n * P), [1.0] * (n * P), [0.0] * (n * P),
                               field, n_steps=T, samples=S, dt=1.0, beta=1.0, radius_sq=1.0, par=par)
@@ -419,3 +422,38 @@ def test_a_resampled_particle_keeps_its_own_speed_by_hand(field, keep):
     np.testing.assert_allclose(np.asarray(nxt), [[1.0, 0.0], [1.0, 0.0]], atol=1e-5)
     np.testing.assert_allclose(np.asarray(speed), [2.0 if keep else 1.0, 1.0], atol=1e-5)
     assert np.asarray(alive).all()
+
+
+def test_pace_mean_scales_the_start_speed_exactly(field):
+    # no noise, the heading already the map's: a pace factor 1.25 walks 1.25 m per 1 s step from x = -9
+    out = rollout(jax.random.key(0), np.array([[-9.0, 0.0]] * P, np.float32), np.ones(P, np.float32),
+                  np.zeros(P, np.float32), prepare_map(field, 1.0), n_steps=T, samples=S, dt=1.0, beta=1.0,
+                  lasting=_lasting(pace_mean=jnp.float32(1.25)))
+    np.testing.assert_allclose(np.asarray(out["x"]), np.broadcast_to(-9.0 + 1.25 * np.arange(T), (P, S, T)), atol=1e-4)
+
+
+def test_followers_are_the_last_samples_of_every_person_by_hand():
+    # 2 people x 4 samples, follow_share 0.5: samples 2 and 3 of each person blend with follow_beta 0.25
+    from bayes_cliff.prediction.rollout import particle_beta
+
+    par = _lasting(follow_share=jnp.float32(0.5), follow_beta=jnp.float32(0.25))
+    np.testing.assert_allclose(np.asarray(particle_beta(par, 1.0, 8, 4)), [1, 1, 0.25, 0.25] * 2)
+    none = _lasting()  # follow_share 0: every particle uses beta
+    np.testing.assert_allclose(np.asarray(particle_beta(none, 1.0, 8, 4)), 1.0)
+
+
+def test_followers_resample_within_their_stratum_by_hand():
+    # one person, 4 samples, samples 2-3 followers. Survivors 0 and 2: failing 1 (non-follower) must take 0 and
+    # failing 3 (follower) must take 2; survivors 0 only: the follower 3 falls back to 0; every draw, 200 keys
+    from bayes_cliff.prediction.rollout import _ancestors
+
+    stratum = jnp.array([False, False, True, True])
+
+    @jax.jit  # traced, as in a rollout (no eager argument validation of the -inf logits)
+    def anc(stays, key):
+        return handlers.seed(lambda: _ancestors(stays, 4, stratum), key)()[0]
+
+    for key in range(200):
+        a = np.asarray(anc(jnp.array([True, False, True, False]), jax.random.key(key)))
+        assert a[1] == 0 and a[3] == 2 and a[0] in (0, 1) and a[2] in (2, 3)
+        assert np.asarray(anc(jnp.array([True, False, False, False]), jax.random.key(key)))[3] == 0

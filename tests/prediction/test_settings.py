@@ -71,7 +71,7 @@ def test_rollout_table_has_every_setting_plus_preset_and_mode():
 
 
 @pytest.mark.parametrize("name", ["speed_pull", "heading_sd", "speed_sd", "pace_sd", "search_sd", "memory_s",
-                                  "resp_temp", "blend_s"])
+                                  "resp_temp", "blend_s", "pace_mean", "follow_share", "follow_beta"])
 def test_nan_or_negative_step_parameters_are_refused(name):
     from bayes_cliff.errors import SettingsError
     from bayes_cliff.prediction.settings import resolve_settings
@@ -81,7 +81,7 @@ def test_nan_or_negative_step_parameters_are_refused(name):
             resolve_settings("atc-paper", **{name: bad})
 
 
-@pytest.mark.parametrize("name", ["heading_sd", "pace_sd", "blend_s", "resp_temp"])
+@pytest.mark.parametrize("name", ["heading_sd", "pace_sd", "blend_s", "resp_temp", "pace_mean", "follow_share"])
 def test_nan_step_parameter_in_a_model_file_is_refused_by_name(name, tmp_path):
     # learned / tuned parameters come from a model TOML: a NaN there is a clear error naming it, never a NaN rollout
     from bayes_cliff.errors import SettingsError
@@ -91,3 +91,21 @@ def test_nan_step_parameter_in_a_model_file_is_refused_by_name(name, tmp_path):
     path.write_text(f'name = "bad"\n[rollout]\npreset = "atc-paper"\n{name} = nan\n')
     with pytest.raises(SettingsError, match=name):
         resolve_settings(config=str(path))
+
+
+def test_follow_share_above_one_is_refused():
+    from bayes_cliff.errors import SettingsError
+    from bayes_cliff.prediction.settings import resolve_settings
+
+    with pytest.raises(SettingsError, match="follow_share"):
+        resolve_settings("atc-paper", follow_share=1.5)
+    assert resolve_settings("atc-paper", follow_share=1.0).follow_share == 1.0
+
+
+def test_thor_keeps_its_speed_rule_and_atc_gets_the_persistent_speed():
+    # the fifth round changed the ATC preset only (docs/prediction-modes.md); THÖR pins the fourth round's values
+    from bayes_cliff.prediction.settings import resolve_settings
+
+    atc, thor = resolve_settings("atc-paper"), resolve_settings("thor")
+    assert (atc.speed_pull, atc.speed_sd, atc.pace_sd, atc.pace_mean) == (0.0, 0.045, 0.1, 1.04)
+    assert (thor.speed_pull, thor.speed_sd, thor.pace_sd, thor.pace_mean) == (0.02, 0.05, 0.075, 1.0)
