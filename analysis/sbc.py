@@ -1,4 +1,4 @@
-"""Simulation-based calibration (SBC) of the map's posterior (the per-cell Laplace posterior at EM's MAP).
+"""Simulation-based calibration (SBC) of the map's posterior (the default ``engine="laplace"`` posterior map).
 
 For each scenario, ``replicates`` cells are simulated from SWGMMs whose parameters are drawn from the model's
 priors (:mod:`bayes_cliff.maps.priors`) except where the scenario fixes them:
@@ -7,17 +7,20 @@ priors (:mod:`bayes_cliff.maps.priors`) except where the scenario fixes them:
 * ``close``: two components 0.6 rad apart in heading (two close modes), weights (0.5, 0.5), 300 points;
 * ``sparse``: one component, 10 points.
 
-Every replicate is one cell, so EM (``priors.n_components`` = the scenario's K) and the Laplace posterior
-(:func:`bayes_cliff.maps.laplace.fit_laplace`) run on all replicates at once. The posterior draws are matched to the
-true components (:func:`bayes_cliff.maps.relabel.relabel_permutation`); the rank of each true μθ (on the circle,
-relative to the posterior circular mean) and μρ among the ``draws`` posterior draws is uniform on 0..draws when
-the posterior is calibrated. Reported: chi-square (``bins`` equal bins) and KS p-values per scenario and
-parameter. The heading prior is uniform on the circle and the model is rotation-equivariant, so fixing a heading
-(``seam``) keeps its rank uniform; fixing a separation (``close``) is not an exact SBC design (the inference
-prior does not know it), so small p-values there say "the posterior of two close modes is not a normal".
+Every replicate is one cell, so EM (``priors.n_components`` = the scenario's K) and the posterior map
+(:func:`bayes_cliff.maps.laplace.fit_laplace` with its defaults: conjugate (μ, Σ) draws, people counted; the
+simulated rows are independent, one per person, so s = 1 and the power posterior is the plain one) run on all
+replicates at once; ``covariance="laplace"`` checks the all-Laplace draws instead. The posterior draws are
+matched to the true components (:func:`bayes_cliff.maps.relabel.relabel_permutation`); the rank of each true μθ
+(on the circle, relative to the posterior circular mean) and μρ among the ``draws`` posterior draws is uniform
+on 0..draws when the posterior is calibrated. Reported: chi-square (``bins`` equal bins) and KS p-values per
+scenario and parameter. The heading prior is uniform on the circle and the model is rotation-equivariant, so
+fixing a heading (``seam``) keeps its rank uniform; fixing a separation (``close``) is not an exact SBC design
+(the inference prior does not know it), so small p-values there say "the posterior of two close modes is not a
+normal".
 Replicates whose EM fit pruned a component are left out (counted).
 
-    python -m analysis.sbc [--replicates 200] [--draws 99] [--seed 0]
+    python -m analysis.sbc [--replicates 200] [--draws 99] [--seed 0] [--covariance conjugate|laplace]
 """
 
 from __future__ import annotations
@@ -73,6 +76,7 @@ def ranks(post, w, means, covs) -> pd.DataFrame:
     from bayes_cliff.angles import wrap_pi
     from bayes_cliff.maps.relabel import apply_permutation, relabel_permutation
 
+    post = post.fitted()  # a prior-only slot (a component EM pruned) is not a posterior of a true component
     m = np.asarray(post.means, np.float64)  # (D, R, K, 2)
     k = means.shape[1]
     keep = np.asarray(post.mask[0]).sum(1) == k
@@ -100,7 +104,7 @@ def uniformity(r: np.ndarray, n_draws: int, bins: int, rng) -> dict:
 
 
 def run(replicates: int = 200, draws: int = 99, seed: int = 0, bins: int = 10, scenarios=tuple(SCENARIOS),
-        progress: bool = False) -> pd.DataFrame:
+        progress: bool = False, covariance: str | None = None) -> pd.DataFrame:
     """The SBC table: one row per (scenario, parameter) with n, chi2_p, ks_p, and the replicates left out."""
     import jax
 
@@ -116,7 +120,8 @@ def run(replicates: int = 200, draws: int = 99, seed: int = 0, bins: int = 10, s
         cells, w, means, covs = simulate(name, replicates, rng, priors)
         key = jax.random.fold_in(jax.random.key(seed), i)
         em = fit_em(cells, priors, jax.random.fold_in(key, 0), progress=progress)
-        post = fit_laplace(cells, em, priors, jax.random.fold_in(key, 1), num_draws=draws, progress=progress)
+        extra = {} if covariance is None else {"covariance": covariance}
+        post = fit_laplace(cells, em, priors, jax.random.fold_in(key, 1), num_draws=draws, progress=progress, **extra)
         table = ranks(post, w, means, covs)
         for par in ("mu_theta", "mu_rho"):
             rows.append({"scenario": name, "parameter": par, "left_out": int(replicates - table["replicate"].nunique()),
@@ -130,8 +135,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--draws", type=int, default=99)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--scenarios", nargs="*", default=list(SCENARIOS), choices=list(SCENARIOS))
+    p.add_argument("--covariance", choices=["conjugate", "laplace"], default=None,
+                   help="the posterior map's (mu, Sigma) draws (default: fit_laplace's default)")
     a = p.parse_args(argv)
-    table = run(a.replicates, a.draws, a.seed, scenarios=tuple(a.scenarios))
+    table = run(a.replicates, a.draws, a.seed, scenarios=tuple(a.scenarios), covariance=a.covariance)
     print(table.to_string(index=False))
     return 0
 

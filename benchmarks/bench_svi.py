@@ -100,7 +100,7 @@ def main(argv=None) -> int:
         post, info = fit_svi(cells, em, priors, k_svi, steps=args.steps, num_draws=args.draws, guide=args.guide,
                              return_info=True, progress=True)
     total = time.perf_counter() - t
-    mask = np.asarray(post.mask[0])
+    mask = np.asarray(post.fitted().mask[0])  # the fitted components (prior-only slots left out)
     th = centre_angles(np.asarray(post.means[..., 0]), sample_axes=(0,))
     sd_t, sd_r = th.std(0)[mask], np.asarray(post.means[..., 1]).std(0)[mask]
     n_k = (np.asarray(post.weights).mean(0) * np.asarray(cells.counts)[:, None])[mask]
@@ -123,8 +123,12 @@ def main(argv=None) -> int:
     order = np.argsort(cells.counts)
     pick = order[(np.linspace(0.3, 0.97, args.nuts_cells) * (len(order) - 1)).astype(int)]
     t = time.perf_counter()
+    from bayes_cliff.maps.laplace import PER_PERSON, effective_counts
+
+    # the Laplace map counts evidence by people: NUTS samples the same power posterior (SVI: rows independent)
+    scale = effective_counts(cells, PER_PERSON)[1][pick] if args.engine == "laplace" else None
     dt = fit_nuts(cells, pick, priors, k_nuts, num_warmup=args.warmup, num_samples=args.samples,
-                  num_chains=args.chains, init=em)
+                  num_chains=args.chains, init=em, scale=scale)
     wall = time.perf_counter() - t
     active = dt["constant_data"]["active"]
     rhat = az.rhat(dt, var_names=["mu_theta", "mu_rho", "weights"])

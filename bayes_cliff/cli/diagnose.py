@@ -1,11 +1,13 @@
 """``bayes-cliff diagnose``: NUTS on a few cells of a map's data, compared with the map's posterior (ArviZ).
 
 The cells are drawn (``--seed``) to span sparse and dense ones (:func:`bayes_cliff.maps.nuts.pick_cells`); NUTS
-runs on the model restricted to the map's components, its chains start at the map and every draw is relabelled
-to the map's components (:mod:`bayes_cliff.maps.relabel`). Written to ``--out DIR``: ``diagnose.nc`` (the NUTS
-DataTree, with a group ``comparison``: per component the NUTS and map posterior sd of μθ and μρ) and
-``diagnose.png`` (map sd against NUTS sd per component). A point map (no draws) gets the NUTS-only diagnostics:
-the sd ratios are null, and a warning says so.
+runs on the model restricted to the map's components with each cell's likelihood raised to the power s = n_eff / n
+(evidence counted by people, ``--per-person``, as the default Laplace map counts it: both describe the same
+posterior), one chain per (cell, chain) vmapped, every chain started at the map, and every draw relabelled to the
+map's components (:mod:`bayes_cliff.maps.relabel`), as the map's own draws are. Written to ``--out DIR``:
+``diagnose.nc`` (the NUTS DataTree, with a group ``comparison``: per component the NUTS and map posterior sd of μθ
+and μρ) and ``diagnose.png`` (map sd against NUTS sd per component). A point map (no draws) gets the NUTS-only
+diagnostics: the sd ratios are null, and a warning says so.
 """
 
 from __future__ import annotations
@@ -29,7 +31,10 @@ def add_arguments(parser) -> None:
                         "90%% coverage of their velocities (ppc_cover90)")
     parser.add_argument("--warmup", type=int, default=1000, metavar="N", help="NUTS warm-up steps (default 1000)")
     parser.add_argument("--samples", type=int, default=1000, metavar="N", help="NUTS draws per chain (default 1000)")
-    parser.add_argument("--chains", type=int, default=2, metavar="N", help="NUTS chains (default 2)")
+    parser.add_argument("--chains", type=int, default=4, metavar="N", help="NUTS chains per cell (default 4)")
+    parser.add_argument("--per-person", type=float, default=None, metavar="P",
+                        help="count each cell's evidence as P observations per person, as the map's posterior does "
+                        "(default: the Laplace map's default, 1; 0: rows independent)")
     parser.add_argument("--model", metavar="TOML", help="model configuration the map was fitted with ([priors])")
     common.add_seed(parser)
     common.add_json(parser, help="print one line of JSON: cells, share_r_hat_ok, ess_bulk_min, sd_ratio_median, "
@@ -41,6 +46,8 @@ def _check(args) -> None:
     for name in ("cells", "warmup", "samples", "chains"):
         if getattr(args, name) < 1:
             raise SettingsError(f"--{name} must be >= 1 (got {getattr(args, name)})")
+    if args.per_person is not None and not args.per_person >= 0:
+        raise SettingsError(f"--per-person must be >= 0 (got {args.per_person})")
     if args.out and Path(args.out).exists() and not Path(args.out).is_dir():
         raise SettingsError(f"--out {args.out}: exists and is not a folder")
 
@@ -130,7 +137,7 @@ def diagnose(args) -> dict:
     import jax
     import numpy as np
 
-    from bayes_cliff.maps import nuts
+    from bayes_cliff.maps import laplace, nuts
     from bayes_cliff.maps.io import read as read_map
 
     cmap = read_map(args.map, map_format=args.map_format)
@@ -142,15 +149,19 @@ def diagnose(args) -> dict:
     cells, priors = _cells(args, cmap)
     k_pick, k_nuts, k_ppc = jax.random.split(jax.random.key(args.seed), 3)
     idx = nuts.pick_cells(cells.counts, args.cells, k_pick)
+    per_person = laplace.PER_PERSON if args.per_person is None else (args.per_person or None)
+    _, scale = laplace.effective_counts(cells, per_person)
     dt = nuts.fit_nuts(cells, idx, priors, k_nuts, num_warmup=args.warmup, num_samples=args.samples,
-                       num_chains=args.chains, init=cmap, progress_bar=False)
+                       num_chains=args.chains, init=cmap, scale=scale[idx],
+                       progress_bar=not getattr(args, "quiet", False))
     table = nuts.compare_sd(dt, cmap if cmap.is_posterior else None, idx)
     mix, agree = nuts.mixing(dt), nuts.sd_agreement(table)
     res = {"cells": [int(i) for i in idx], "counts": [int(c) for c in np.asarray(cells.counts)[idx]],
            "n_params": mix["n_params"], "share_r_hat_ok": mix["share_r_hat_ok"], "r_hat_max": mix["r_hat_max"],
            "ess_bulk_min": mix["ess_bulk_min"], "share_ess_ok": mix["share_ess_ok"], **agree,
            "map_posterior": bool(cmap.is_posterior), "relabelled_draws": int(dt["posterior"].attrs["relabelled_draws"]),
-           "divergences": int(np.asarray(dt["sample_stats"]["diverging"]).sum())}
+           "divergences": int(np.asarray(dt["sample_stats"]["diverging"]).sum()),
+           "likelihood_power": [round(float(v), 4) for v in scale[idx]]}
     if args.heldout:
         res["ppc_cover90"], res["ppc_n_obs"] = _ppc_cover90(cmap, args.heldout, args.format, k_ppc)
     if args.out:
@@ -162,12 +173,6 @@ def run(args) -> int:
     import math
 
     _check(args)
-    try:  # two chains on two cores; no effect once JAX has started (then the chains run one after the other)
-        import numpyro
-
-        numpyro.set_host_device_count(max(2, args.chains))
-    except Exception:  # pragma: no cover - a JAX build without host devices
-        pass
     res = diagnose(args)
     clean = {k: (None if isinstance(v, float) and not math.isfinite(v) else round(v, 6) if isinstance(v, float)
                  else v) for k, v in res.items()}

@@ -1,21 +1,28 @@
 """NUTS on a handful of cells of the NumPyro cell model -> an ArviZ ``xarray.DataTree`` for R-hat / ESS.
 
-:func:`fit_nuts` checks what SVI (:mod:`bayes_cliff.maps.svi`) gives for the whole map: the chains start at EM's
-map (the same labelling of the components in every chain), NUTS runs on a jitted potential of
-:func:`~bayes_cliff.maps.model.cell_model` (``likelihood="fast"``), and headings leave centred
-(:func:`~bayes_cliff.maps.posterior.centre_angles`), so ArviZ's linear summaries are the circular ones.
+:func:`fit_nuts` checks a posterior map (:mod:`bayes_cliff.maps.laplace`, :mod:`bayes_cliff.maps.svi`) on a few
+cells. Each (cell, chain) is one NUTS chain of its own (own step size, own dense mass matrix), all of them vmapped
+in one jitted program built from :func:`numpyro.infer.hmc.hmc`; cells are run in buckets of similar size
+(:func:`size_buckets`). Every chain starts at the map (posterior mean, prior-only slots left out) plus a small
+jitter, so all chains share the map's labelling; draws are then relabelled to the map's components
+(:mod:`bayes_cliff.maps.relabel`), as the map's own draws are in :func:`compare_sd`. The target is the model of
+:func:`~bayes_cliff.maps.model.cell_model` restricted to the map's slots, with each cell's likelihood raised to a
+power s (:func:`tempered_model`): s = n_eff / n reproduces the posterior the Laplace map describes when it counts
+evidence by people (:func:`bayes_cliff.maps.laplace.effective_counts`), s = 1 the posterior with independent
+rows. Headings leave centred (:func:`~bayes_cliff.maps.posterior.centre_angles`), so ArviZ's linear summaries are
+the circular ones.
 """
 
 from __future__ import annotations
 
 from functools import partial
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import numpyro
 import pandas as pd
-from numpyro.infer import MCMC, NUTS
 from numpyro.infer.util import constrain_fn, potential_energy, unconstrain_fn
 
 from bayes_cliff.angles import wrap_pi
@@ -23,7 +30,7 @@ from bayes_cliff.errors import SettingsError
 from bayes_cliff.maps.cells import RaggedCells, as_ragged
 from bayes_cliff.maps.cliffmap import CliffMap
 from bayes_cliff.maps.em import fit_em
-from bayes_cliff.maps.model import LATENT_SITES, cell_model
+from bayes_cliff.maps.model import LATENT_SITES, sample_parameters, swgmm_loglik
 from bayes_cliff.maps.posterior import centre_angles, init_values
 from bayes_cliff.maps.priors import Priors
 from bayes_cliff.maps.relabel import RelabelInfo, apply_permutation, relabel_permutation
@@ -39,33 +46,147 @@ def _start_map(sub_cells: RaggedCells, idx: np.ndarray, init: CliffMap | None, p
     return sub
 
 
-def _run_chains(model, args, kwargs, sites, key_jitter, key_run, *, num_warmup, num_samples, num_chains, jitter,
-                chain_method, progress_bar, target_accept=0.8):
-    """NUTS from ``sites`` + N(0, jitter²) in the unconstrained space; (constrained samples, extra fields)."""
+def tempered_model(values, mask, priors: Priors, theta_ref=None, slots=None, scale=None):
+    """:func:`~bayes_cliff.maps.model.cell_model` (``likelihood="fast"``) with each cell's likelihood raised to the
+    power ``scale`` (C,) (None: 1): the posterior p(θ) p(x | θ)^s that the Laplace map describes when it counts
+    evidence by people (:func:`bayes_cliff.maps.laplace.effective_counts`, s = n_eff / n)."""
+    values = jnp.asarray(values, jnp.float32)
+    mask = jnp.asarray(mask, bool)
+    sites = sample_parameters(mask.shape[0], priors, theta_ref)
+    theta = jnp.swapaxes(sites["mu_theta_offset"], 0, 1)
+    theta = theta if theta_ref is None else theta + theta_ref
+    ll = swgmm_loglik(sites["weights"], theta, jnp.swapaxes(sites["mu_rho"], 0, 1),
+                      jnp.swapaxes(sites["precision_tril"], 0, 1), values[..., 0], values[..., 1], mask, slots)
+    with numpyro.plate("cell", mask.shape[0], dim=-1):
+        numpyro.factor("obs_loglik", ll if scale is None else scale * ll)
 
-    # NUTS on a jitted potential (HMC's initialisation runs eagerly; op by op it cost more than the sampling)
-    @jax.jit
-    def potential(u):
-        return potential_energy(model, args, kwargs, u)
 
-    @jax.jit
-    def start(key):
-        u = unconstrain_fn(model, args, kwargs, sites)
-        keys = jax.random.split(key, len(u))
-        return {name: v[None] + jitter * jax.random.normal(kk, (num_chains, *v.shape))
-                for (name, v), kk in zip(u.items(), keys, strict=True)}
+def _one_cell(priors: Priors):
+    """``potential_fn_gen`` of one cell (its arrays without the cell axis) for :func:`numpyro.infer.hmc.hmc`."""
 
-    init_params = start(key_jitter)
-    if num_chains == 1:
-        init_params = {n: v[0] for n, v in init_params.items()}
-    mcmc = MCMC(NUTS(potential_fn=potential, target_accept_prob=target_accept), num_warmup=num_warmup,
-                num_samples=num_samples,
-                num_chains=num_chains, chain_method=chain_method, progress_bar=progress_bar)
-    mcmc.run(key_run, init_params=init_params, extra_fields=("diverging", "num_steps", "energy"))
-    unconstrained = mcmc.get_samples(group_by_chain=True)
-    to_model = jax.jit(jax.vmap(jax.vmap(lambda u: constrain_fn(model, args, kwargs, u, return_deterministic=True))))
-    samples = {n: np.asarray(v) for n, v in to_model(unconstrained).items() if n in (*LATENT_SITES, "mu_theta", "cov")}
-    return samples, mcmc.get_extra_fields(group_by_chain=True)
+    def args(values, mask, theta_ref, slots, scale):
+        return (values[None], mask[None], priors), {"theta_ref": theta_ref[None], "slots": slots[None],
+                                                    "scale": scale[None]}
+
+    def gen(values, mask, theta_ref, slots, scale):
+        a, kw = args(values, mask, theta_ref, slots, scale)
+        return lambda u: potential_energy(tempered_model, a, kw, u)
+
+    return gen, args
+
+
+class _Lanes(NamedTuple):
+    """One NUTS chain per lane (cell × chain), the lanes vmapped: per-lane data and start (no cell axis)."""
+
+    values: jax.Array  # (L, N, 2)
+    mask: jax.Array  # (L, N)
+    theta_ref: jax.Array  # (L, K)
+    slots: jax.Array  # (L, K)
+    scale: jax.Array  # (L,)
+
+
+def _sampler(priors: Priors, num_warmup: int, target_accept: float, dense_mass: bool, max_tree_depth: int):
+    """(init(keys, u0, lanes), advance(state, lanes, n)) of per-lane NUTS, jitted and vmapped over lanes."""
+    from numpyro.infer.hmc import hmc
+
+    gen, _ = _one_cell(priors)
+    init_kernel, sample_kernel = hmc(potential_fn_gen=gen, algo="NUTS")
+
+    def init_one(key, u0, lane):
+        return init_kernel(u0, num_warmup, target_accept_prob=target_accept, dense_mass=dense_mass,
+                           max_tree_depth=max_tree_depth, model_args=tuple(lane), rng_key=key)
+
+    def advance_one(state, lane, n: int):
+        def step(s, _):
+            s = sample_kernel(s, model_args=tuple(lane))
+            return s, (s.z, s.diverging, s.num_steps, s.energy)
+
+        return jax.lax.scan(step, state, None, length=n)
+
+    init = jax.jit(jax.vmap(init_one))
+    advance = jax.jit(jax.vmap(advance_one, in_axes=(0, 0, None)), static_argnums=2)
+    return init, advance
+
+
+def _run_lanes(priors, lanes: _Lanes, u0: dict, key, *, num_warmup, num_samples, target_accept, dense_mass,
+               max_tree_depth, progress_bar, chunk: int = 100):
+    """Warm-up then sampling of every lane, ``chunk`` iterations per jitted call (tqdm over them):
+    (unconstrained draws {site: (L, D, ...)}, extra fields {name: (L, D)})."""
+    from tqdm.auto import tqdm
+
+    init, advance = _sampler(priors, num_warmup, target_accept, dense_mass, max_tree_depth)
+    n_lanes = lanes.mask.shape[0]
+    state = init(jax.random.split(key, n_lanes), u0, lanes)
+    total = num_warmup + num_samples
+    draws, extra = [], []
+    with tqdm(total=total, disable=not progress_bar, desc="NUTS", unit="it") as bar:
+        done = 0
+        while done < total:  # warm-up chunks end at num_warmup exactly, so no draw mixes the two phases
+            n = min(chunk, num_warmup - done) if done < num_warmup else min(chunk, total - done)
+            state, (z, div, steps, energy) = advance(state, lanes, n)
+            if done >= num_warmup:
+                draws.append(jax.device_get(z))
+                extra.append((np.asarray(div), np.asarray(steps), np.asarray(energy)))
+            done += n
+            bar.update(n)
+    z = {name: np.concatenate([d[name] for d in draws], 1) for name in draws[0]}
+    fields = {name: np.concatenate([e[i] for e in extra], 1)
+              for i, name in enumerate(("diverging", "num_steps", "energy"))}
+    return z, fields
+
+
+def _constrain(priors, lanes: _Lanes, z: dict) -> dict:
+    """Unconstrained lane draws (L, D, ...) -> the model's sites and ``mu_theta``, ``cov`` (L, D, <one cell>).
+    The deterministic sites do not read the data, so the model runs here on one masked-out observation."""
+    _, args = _one_cell(priors)
+    n = lanes.mask.shape[0]
+    light = lanes._replace(values=jnp.zeros((n, 1, 2), jnp.float32), mask=jnp.zeros((n, 1), bool))
+
+    def one(lane_args, u):
+        a, kw = args(*lane_args)
+        return constrain_fn(tempered_model, a, kw, u, return_deterministic=True)
+
+    fn = jax.jit(jax.vmap(jax.vmap(one, in_axes=(None, 0)), in_axes=(0, 0)))
+    out = fn(tuple(light), z)
+    return {n: np.asarray(v) for n, v in out.items() if n in (*LATENT_SITES, "mu_theta", "cov")}
+
+
+def size_buckets(counts, base: int = 2, smallest: int = 16) -> np.ndarray:
+    """Padded width of each cell's bucket: the smallest ``smallest``·``base``^j ≥ its count (cells of one bucket
+    run vmapped together, so a sparse cell is not padded to the busiest cell's size)."""
+    counts = np.maximum(np.asarray(counts, np.int64), 1)
+    j = np.ceil(np.log(np.maximum(counts / smallest, 1.0)) / np.log(base) - 1e-9).astype(np.int64)
+    return (smallest * base ** np.maximum(j, 0)).astype(np.int64)
+
+
+def _run_buckets(priors, lanes: _Lanes, u0: dict, counts_per_lane: np.ndarray, key, **kw):
+    """:func:`_run_lanes` once per size bucket (:func:`size_buckets`), lanes trimmed to the bucket's width;
+    results back in lane order."""
+    width = size_buckets(counts_per_lane)
+    z_all, extra_all = {}, {}
+    for b, w in enumerate(np.unique(width)):
+        sel = np.flatnonzero(width == w)
+        sub = _Lanes(lanes.values[sel, :w], lanes.mask[sel, :w], *(a[sel] for a in lanes[2:]))
+        z, extra = _run_lanes(priors, sub, {n: v[sel] for n, v in u0.items()}, jax.random.fold_in(key, b), **kw)
+        for store, part in ((z_all, z), (extra_all, extra)):
+            for name, v in part.items():
+                if name not in store:
+                    store[name] = np.zeros((len(width), *v.shape[1:]), v.dtype)
+                store[name][sel] = v
+    return z_all, extra_all
+
+
+def _to_chains(samples: dict, n_cells: int, n_chains: int) -> dict:
+    """Lane-major draws (C·chains, D, <one cell>) -> (chain, draw, C, K, ...) for cell-major sites and
+    (chain, draw, K, C, ...) for component-major ones (the layout of :func:`~bayes_cliff.maps.model.cell_model`)."""
+    out = {}
+    for name, v in samples.items():
+        v = v.reshape(n_cells, n_chains, *v.shape[1:])  # (C, chain, D, ...one-cell site...)
+        if name in ("weights", "mu_theta", "cov"):  # one-cell shape (1, K, ...)
+            out[name] = np.moveaxis(v[:, :, :, 0], 0, 2)
+        else:  # (K, 1, ...)
+            out[name] = np.moveaxis(v[:, :, :, :, 0], 0, 3)
+    return out
 
 
 def relabel_samples(samples: dict, reference: CliffMap, active: np.ndarray, theta_ref) -> tuple[dict, RelabelInfo]:
@@ -100,6 +221,7 @@ def _datatree(samples: dict, extra: dict, idx: np.ndarray, k: int, active: np.nd
         "precision_tril": ["component", "cell", "var", "var2"],
         "mu_theta": ["cell", "component"],
         "cov": ["cell", "component", "var", "var2"],
+        "diverging": ["cell"], "n_steps": ["cell"], "energy": ["cell"],
     }
     stats = {"diverging": np.asarray(extra["diverging"]), "n_steps": np.asarray(extra["num_steps"]),
              "energy": np.asarray(extra["energy"])}
@@ -121,6 +243,17 @@ def _datatree(samples: dict, extra: dict, idx: np.ndarray, k: int, active: np.nd
     return dt
 
 
+def _lane_starts(model, args, kwargs, sites, lane_cell: np.ndarray, key, jitter: float) -> dict:
+    """Unconstrained start of every lane: its cell's start ``sites`` + N(0, jitter²) noise, shapes of one cell."""
+    u = unconstrain_fn(model, args, kwargs, sites)
+    out = {}
+    for kk, (name, v) in zip(jax.random.split(key, len(u)), sorted(u.items()), strict=True):
+        v = np.asarray(v)
+        one = v[lane_cell][:, None] if name == "weights" else np.moveaxis(v[:, lane_cell], 1, 0)[:, :, None]
+        out[name] = jnp.asarray(one) + jitter * jax.random.normal(kk, one.shape)
+    return out
+
+
 def fit_nuts(
     cells,
     cell_indices,
@@ -128,35 +261,42 @@ def fit_nuts(
     key: jax.Array | None = None,
     num_warmup: int = 1000,
     num_samples: int = 1000,
-    num_chains: int = 2,
+    num_chains: int = 4,
     *,
     init: CliffMap | None = None,
     slots: str = "active",
-    jitter: float = 0.1,
-    chain_method: str | None = None,
+    jitter: float = 0.05,
+    scale=None,
     progress_bar: bool = False,
     relabel: bool = True,
     target_accept: float = 0.9,
+    dense_mass: bool = True,
+    max_tree_depth: int = 8,
+    chain_method: str | None = None,
 ):
     """NUTS on a handful of cells -> ArviZ ``xarray.DataTree`` with dims (chain, draw, cell, component, ...).
 
+    Every (cell, chain) is its own NUTS chain with its own step size and (dense) mass matrix, all of them vmapped
+    in one program (:func:`numpyro.infer.hmc.hmc`), so a sparse cell does not take the busy cells' step size.
+
     :param cells: ``CellObservations`` / ``RaggedCells``; ``cell_indices``: which cells (a few).
-    :param init: a point map with one location per cell (EM's MAP); None: EM is run on these cells.
-        Each chain starts at its parameters plus N(0, ``jitter``²) noise in the unconstrained space, and the
-        heading references θref are its headings, so every chain explores the same labelling of the components.
-    :param slots: ``"active"`` (default): the model restricted to the slots EM kept (``slots`` of
-        :func:`~bayes_cliff.maps.model.cell_model`); ``"all"``: all K slots. With all slots the posterior is
-        multimodal (an empty slot can split a busy component: seen with α = 0.5), so chains may sit in different
-        modes and R-hat then compares modes; the restricted posterior is the one EM's map and the SVI map describe.
-    :param chain_method: default ``"parallel"`` when there are enough devices
-        (``numpyro.set_host_device_count`` before JAX starts), else ``"sequential"``.
+    :param init: a point map with one location per cell (EM's MAP), or a posterior map (its posterior mean,
+        which leaves out prior-only slots, ``CliffMap.prior_only``); None: EM is run on these cells. Each chain
+        starts at its parameters plus N(0, ``jitter``²) noise in the unconstrained space, and the heading
+        references θref are its headings, so every chain starts in the same mode and labelling of the components.
+    :param slots: ``"active"`` (default): the model restricted to the map's slots (``slots`` of
+        :func:`~bayes_cliff.maps.model.cell_model`); ``"all"``: all K slots (multimodal: an empty slot can split
+        a busy component).
+    :param scale: (C,) power of each cell's likelihood (:func:`tempered_model`; the Laplace map's
+        s = n_eff / n from :func:`bayes_cliff.maps.laplace.effective_counts`); None: 1 (rows independent).
+    :param chain_method: ignored (kept for callers of the earlier version: the chains are always vmapped).
 
     Posterior variables: the model's sites (``weights``, ``mu_theta_offset``, ``mu_rho``, ``precision_tril``) and
     the deterministic ``mu_theta`` (centred, see :mod:`bayes_cliff.maps.posterior`) and ``cov``; with
     ``slots="active"`` ``weights`` are renormalised over the used slots (unused slots: NaN) and group
-    ``constant_data`` holds ``active``. R-hat / ESS: ``arviz.rhat(dt)``, ``arviz.ess(dt)``, ``arviz.summary(dt)``
-    (unused slots are NaN).
+    ``constant_data`` holds ``active`` and ``scale``. R-hat / ESS: :func:`mixing`, ``arviz.rhat(dt)``.
     """
+    del chain_method
     if key is None:
         raise SettingsError("fit_nuts needs a jax.random key (key=jax.random.key(seed))")
     priors = priors or Priors()
@@ -166,25 +306,31 @@ def fit_nuts(
     sub_cells = as_ragged(cells, "fit_nuts").take(idx)
     padded = sub_cells.padded()
     values, mask = jnp.asarray(padded.values, jnp.float32), jnp.asarray(padded.mask, bool)
-    model = partial(cell_model, priors=priors, likelihood="fast")
-    if chain_method is None:
-        chain_method = "parallel" if jax.local_device_count() >= num_chains else "sequential"
-
     k_init, k_jitter, k_run = jax.random.split(key, 3)
     sub = _start_map(sub_cells, idx, init, priors, k_init)
     sites, theta_ref, active = init_values(sub, np.asarray(mask.sum(1)), priors)
-    used = jnp.asarray(active) if slots == "active" else None
-    samples, extra = _run_chains(
-        model, (values, mask), {"theta_ref": theta_ref, "slots": used}, sites, k_jitter, k_run,
-        num_warmup=num_warmup, num_samples=num_samples, num_chains=num_chains, jitter=jitter,
-        chain_method=chain_method, progress_bar=progress_bar, target_accept=target_accept,
-    )
+    used = np.asarray(active) if slots == "active" else np.ones(active.shape, bool)
+    s = np.ones(len(idx)) if scale is None else np.asarray(scale, np.float64).reshape(len(idx))
+    if not (np.isfinite(s) & (s > 0)).all():
+        raise SettingsError(f"scale (the likelihood powers) must be finite and > 0, got {s.tolist()}")
+    lane_cell = np.repeat(np.arange(len(idx)), num_chains)
+    lanes = _Lanes(values[lane_cell], mask[lane_cell], jnp.asarray(theta_ref)[lane_cell],
+                   jnp.asarray(used)[lane_cell], jnp.asarray(s[lane_cell], jnp.float32))
+    model = partial(tempered_model, priors=priors)
+    u0 = _lane_starts(model, (values, mask), {"theta_ref": theta_ref, "slots": jnp.asarray(used)}, sites, lane_cell,
+                      k_jitter, jitter)
+    z, extra = _run_buckets(priors, lanes, u0, np.asarray(sub_cells.counts)[lane_cell], k_run,
+                            num_warmup=num_warmup, num_samples=num_samples, target_accept=target_accept,
+                            dense_mass=dense_mass, max_tree_depth=max_tree_depth, progress_bar=progress_bar)
+    samples = _to_chains(_constrain(priors, lanes, z), len(idx), num_chains)
+    extra = {n: np.moveaxis(v.reshape(len(idx), num_chains, -1), 0, 2) for n, v in extra.items()}  # (chain, draw, C)
     n_changed = 0
     if relabel:
         samples, info = relabel_samples(samples, sub.posterior_mean(), active, theta_ref)
         n_changed = info.n_changed
     dt = _datatree(samples, extra, idx, priors.n_components, active, slots == "active", sub_cells.counts)
     dt["posterior"].attrs["relabelled_draws"] = int(n_changed)
+    dt["constant_data"] = dt["constant_data"].to_dataset().assign(scale=("cell", s))
     return dt
 
 
@@ -239,7 +385,8 @@ def compare_sd(dt, posterior: CliffMap | None, cell_indices) -> pd.DataFrame:
         return out
     from bayes_cliff.maps.relabel import relabel_map
 
-    sub, _ = relabel_map(posterior.take(idx))
+    sub = posterior.take(idx)
+    sub, _ = relabel_map(sub.fitted() if hasattr(sub, "fitted") else sub)
     mt, mr = np.asarray(sub.means[..., 0], np.float64), np.asarray(sub.means[..., 1], np.float64)
     out["map_theta_sd"] = centre_angles(mt, (0,)).std(0, ddof=1)[cell, comp]
     out["map_rho_sd"] = mr.std(0, ddof=1)[cell, comp]

@@ -28,8 +28,10 @@ def test_diagnose_json_and_files(laplace_nc, data, tmp_path, capsys):
                    "--heldout", str(data["test"]), "--json", "--out", str(out), *FAST])
     assert rc == 0
     res = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
-    for k in ("cells", "share_r_hat_ok", "ess_bulk_min", "sd_ratio_median", "sd_ratio_within_1_5", "ppc_cover90"):
+    for k in ("cells", "share_r_hat_ok", "ess_bulk_min", "sd_ratio_median", "sd_ratio_within_1_5", "ppc_cover90",
+              "likelihood_power"):
         assert k in res
+    assert all(0.0 < s <= 1.0 for s in res["likelihood_power"])  # the map's people-counted power s = n_eff / n
     assert len(res["cells"]) == 2 and res["map_posterior"] is True
     assert 0.0 <= res["share_r_hat_ok"] <= 1.0 and res["ess_bulk_min"] > 0
     assert 0.1 < res["sd_ratio_median"] < 10 and 0.5 < res["ppc_cover90"] <= 1.0
@@ -53,3 +55,11 @@ def test_bad_options_are_one_line_errors(fitted_csv, data, capsys):
     assert rc == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "--cells" in err[0]
+
+
+def test_bad_per_person_is_a_one_line_error(fitted_csv, data, capsys):
+    rc = cli.main(["diagnose", "--map", str(fitted_csv), "--data", str(data["train"]), "--format", "csv",
+                   "--per-person", "-1"])
+    assert rc == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--per-person" in err[0]

@@ -1,4 +1,5 @@
-"""NUTS on one cell: ArviZ DataTree layout, R-hat / ESS, no divergences, agreement with SVI; input checks."""
+"""NUTS on one cell: ArviZ DataTree layout, R-hat / ESS, no divergences, agreement with SVI; the tempered
+likelihood (exact potential; sd × 1/√s); size buckets; input checks."""
 
 from __future__ import annotations
 
@@ -8,15 +9,14 @@ import numpy as np
 import pytest
 
 from bayes_cliff.errors import SettingsError
-from bayes_cliff.maps.nuts import fit_nuts
+from bayes_cliff.maps.nuts import fit_nuts, size_buckets, tempered_model
 from tests.maps.conftest import PRIORS, component_stats
 
 
 @pytest.fixture(scope="module")
 def nuts(svi_problem):  # about 15 s with a warm compilation cache, 40 s cold
     cells, init, _, _ = svi_problem
-    return fit_nuts(cells, [1], PRIORS, jax.random.key(3), num_warmup=200, num_samples=200, num_chains=2, init=init,
-                    chain_method="vectorized")
+    return fit_nuts(cells, [1], PRIORS, jax.random.key(3), num_warmup=200, num_samples=200, num_chains=2, init=init)
 
 
 @pytest.mark.slow
@@ -50,5 +50,48 @@ def test_fit_nuts_checks_its_inputs(svi_problem):
         fit_nuts(cells, [1], PRIORS, None, init=init)
     with pytest.raises(SettingsError, match="slots"):
         fit_nuts(cells, [1], PRIORS, jax.random.key(0), init=init, slots="some")
+    with pytest.raises(SettingsError, match="scale"):
+        fit_nuts(cells, [1], PRIORS, jax.random.key(0), init=init, scale=[0.0])
     with pytest.raises(SettingsError, match="CellObservations or RaggedCells"):
         fit_nuts({"x": [0.0]}, [0], PRIORS, jax.random.key(0), init=init)
+
+
+def test_tempered_potential_is_prior_plus_scaled_loglik(svi_problem):
+    from numpyro.infer.util import log_density
+
+    cells, init, _, _ = svi_problem
+    from bayes_cliff.maps.posterior import init_values
+
+    sub = cells.take([0, 3])
+    padded = sub.padded()
+    sites, ref, act = init_values(init.take([0, 3]), sub.counts, PRIORS)
+    args = (padded.values, padded.mask, PRIORS)
+
+    def parts(scale):
+        lp, tr = log_density(tempered_model, args, {"theta_ref": ref, "slots": act, "scale": scale}, sites)
+        return float(lp), np.asarray(tr["obs_loglik"]["fn"].log_factor)
+
+    lp1, ll1 = parts(None)
+    lp_s, ll_s = parts(np.array([0.25, 0.5], np.float32))
+    np.testing.assert_allclose(ll_s, ll1 * [0.25, 0.5], rtol=1e-6)
+    np.testing.assert_allclose(lp1 - lp_s, 0.75 * ll1[0] + 0.5 * ll1[1], rtol=1e-5)
+
+
+def test_size_buckets():
+    np.testing.assert_array_equal(size_buckets([1, 16, 17, 32, 33, 300, 1228]), [16, 16, 32, 32, 64, 512, 2048])
+
+
+@pytest.mark.slow
+def test_each_cell_is_its_own_chain_and_power_s_widens_by_one_over_sqrt_s(svi_problem):
+    """The same one-component cell twice, likelihood powers 1 and 1/4: the same posterior mean, sd × 2."""
+    cells, init, _, _ = svi_problem
+    dt = fit_nuts(cells.take([4, 4]), [0, 1], PRIORS, jax.random.key(5), num_warmup=300, num_samples=400,
+                  num_chains=2, init=init.take([4, 4]), scale=np.array([1.0, 0.25]))
+    post = dt["posterior"]
+    rho = post["mu_rho"].isel(component=0).values.reshape(-1, 2)
+    theta = post["mu_theta"].isel(component=0).values.reshape(-1, 2)
+    ratio = np.r_[rho.std(0)[1] / rho.std(0)[0], theta.std(0)[1] / theta.std(0)[0]]
+    assert ((ratio > 1.7) & (ratio < 2.3)).all(), ratio
+    assert abs(rho.mean(0)[1] - rho.mean(0)[0]) < 3 * rho.std(0)[1] / np.sqrt(200)
+    np.testing.assert_allclose(dt["constant_data"]["scale"].values, [1.0, 0.25])
+    assert float(az.rhat(dt, var_names=["mu_rho"])["mu_rho"].isel(component=0).max()) < 1.02
