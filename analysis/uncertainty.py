@@ -66,12 +66,24 @@ def cells_for(ctx: Context, n: int, repetition: int, cmap):
     return cells.take(take)
 
 
+def laplace_settings(ctx: Context, n: int, repetition: int) -> dict:
+    """The cache key of the Laplace posterior map of (n, r): the map's, the draws, and every default of
+    :func:`~bayes_cliff.maps.laplace.fit_laplace` (so a changed default, e.g. ``empty_slots``, is a new map)."""
+    import inspect
+
+    from bayes_cliff.maps.laplace import fit_laplace
+
+    defaults = {k: p.default for k, p in inspect.signature(fit_laplace).parameters.items()
+                if p.default is not inspect.Parameter.empty and k not in ("priors", "key", "progress", "num_draws")}
+    return common.map_settings(ctx, n, repetition, engine="laplace", draws=ctx.settings.svi_draws, laplace=defaults)
+
+
 def posterior_map(ctx: Context, n: int, repetition: int):
     """Laplace posterior map (draw axis) of the nested draw (n, r), at its EM map; cached."""
     from bayes_cliff.maps.laplace import fit_laplace
 
     s = ctx.settings
-    settings = common.map_settings(ctx, n, repetition, engine="laplace", draws=s.svi_draws)
+    settings = laplace_settings(ctx, n, repetition)
 
     def compute():
         init = common.fit_map(ctx, n, repetition)
@@ -83,7 +95,9 @@ def posterior_map(ctx: Context, n: int, repetition: int):
 
 
 def circular_summary(post) -> pd.DataFrame:
-    """Per (cell, component): circular mean [rad, 0..2π) and circular std [rad] of θ over draws, ρ mean/sd, weight."""
+    """Per (cell, component): circular mean [rad, 0..2π) and circular std [rad] of θ over draws, ρ mean/sd, weight;
+    fitted components only (prior-only slots are prior draws, not components: ``CliffMap.fitted``)."""
+    post = post.fitted()
     theta = np.asarray(post.means[..., 0], np.float64)  # (D, L, K)
     c, s_ = np.cos(theta).mean(0), np.sin(theta).mean(0)
     r = np.clip(np.hypot(c, s_), 1e-12, 1.0)
@@ -108,7 +122,7 @@ def arviz_summary(post, cells: np.ndarray) -> pd.DataFrame:
 
     from bayes_cliff.maps.posterior import posterior_datatree
 
-    dt = posterior_datatree(post)
+    dt = posterior_datatree(post.fitted())
     sub = dt["posterior"].to_dataset().isel(cell=np.asarray(cells))
     table = az.summary(sub, var_names=["weight", "theta", "rho"])
     table = pd.DataFrame(table)
@@ -148,12 +162,17 @@ def numeric_frame(columns, text: tuple[str, ...] = ()) -> pd.DataFrame:
 
 
 def nuts_diagnostics(ctx: Context, n: int, repetition: int, post) -> tuple[pd.DataFrame, pd.DataFrame]:
-    """R-hat / ESS of NUTS on a handful of cells, and NUTS vs SVI posterior sd of the component means; cached."""
+    """R-hat / ESS of NUTS on a handful of cells, and NUTS vs the posterior map's sd of the component means; cached.
+    NUTS samples the posterior the (Laplace) map approximates: each cell's likelihood to the power s = n_eff / n,
+    its evidence counted by people (``laplace.effective_counts`` with ``laplace.PER_PERSON``)."""
     from bayes_cliff.maps import nuts
 
     s = ctx.settings
+    from bayes_cliff.maps.laplace import PER_PERSON, effective_counts
+
     settings = {**common.map_settings(ctx, n, repetition), "what": "nuts", "cells": s.nuts_cells,
-                "warmup": s.nuts_warmup, "samples": s.nuts_samples, "chains": s.nuts_chains}
+                "warmup": s.nuts_warmup, "samples": s.nuts_samples, "chains": s.nuts_chains,
+                "per_person": PER_PERSON}
 
     def compute():
         import arviz as az
@@ -164,7 +183,7 @@ def nuts_diagnostics(ctx: Context, n: int, repetition: int, post) -> tuple[pd.Da
         priors = dataclasses.replace(s.priors(), n_components=int(init.n_components))  # the map's K slots
         dt = nuts.fit_nuts(cells, idx, priors, common.key(s.seed, "nuts", repetition, n),
                            num_warmup=s.nuts_warmup, num_samples=s.nuts_samples, num_chains=s.nuts_chains,
-                           init=init)
+                           init=init, scale=effective_counts(cells, PER_PERSON)[1][idx])
         table = pd.DataFrame(az.summary(dt, var_names=["weights", "mu_theta", "mu_rho"]))
         table = table.reset_index().rename(columns={"index": "parameter"})
         post_ds = dt["posterior"].to_dataset()
@@ -236,7 +255,7 @@ def prediction_calibration(ctx: Context, n: int, repetition: int, em, post) -> t
     """Scores and coverage of EM, SVI-mean and posterior-predictive rollouts on the test tracks; cached."""
     s = ctx.settings
     settings = {**common.eval_settings(ctx, what="calibration"), "em": common.map_settings(ctx, n, repetition),
-                "svi": common.map_settings(ctx, n, repetition, engine="laplace", draws=s.svi_draws),
+                "svi": laplace_settings(ctx, n, repetition),
                 "samples": s.calibration_samples}
 
     def compute():
@@ -262,7 +281,7 @@ def prediction_calibration(ctx: Context, n: int, repetition: int, em, post) -> t
 def velocity_check(ctx: Context, n: int, repetition: int, em, post) -> tuple[pd.DataFrame, pd.DataFrame]:
     s = ctx.settings
     settings = {**common.eval_settings(ctx, what="velocity-ppc"), "em": common.map_settings(ctx, n, repetition),
-                "svi": common.map_settings(ctx, n, repetition, engine="laplace", draws=s.svi_draws)}
+                "svi": laplace_settings(ctx, n, repetition)}
 
     def compute():
         rows, curves = [], []
