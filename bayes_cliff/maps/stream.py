@@ -294,10 +294,11 @@ def with_stats(cells: RaggedCells, cmap: CliffMap, fit_settings, origin=(0.0, 0.
 
 
 def fit_cells(cells: RaggedCells, samples: np.ndarray, priors, fit_settings, key, *, progress: bool = False,
-              origin=(0.0, 0.0), first_windings: int | None = 1) -> OnlineMap:
+              origin=(0.0, 0.0), first_windings: int | None = 1, min_bucket_rows: int = 128) -> OnlineMap:
     """EM on in-memory cells (the ``[fit]`` settings: :func:`~.em.fit_em`, or with ``select = "bic"`` the
     per-cell choice of :func:`~.select.fit_selected`, as :func:`bayes_cliff.fit`) and the statistics of their data.
-    ``first_windings``: of the BIC selection's first pass (:func:`~.select.fit_selected`)."""
+    ``first_windings``: of the BIC selection's first pass (:func:`~.select.fit_selected`); ``min_bucket_rows``: the
+    smallest row bucket for little data (:func:`~.em.fit_em`)."""
     f = fit_settings
     em_fit = fit_em
     if getattr(f, "select", "fixed") == "bic":  # as bc.fit: K_max slots, then BIC per cell (maps/select.py)
@@ -307,7 +308,7 @@ def fit_cells(cells: RaggedCells, samples: np.ndarray, priors, fit_settings, key
         priors = dataclasses.replace(priors, n_components=int(f.max_components))
     cmap = em_fit(cells, priors, key, max_iter=f.max_iter, tol=f.tol, windings=f.windings, row_length=f.row_length,
                   bucket_slots=f.bucket_slots, init_size=f.init_size, lloyd_iters=f.lloyd_iters,
-                  round_steps=f.round_steps, progress=progress)
+                  round_steps=f.round_steps, progress=progress, min_bucket_rows=min_bucket_rows)
     return with_stats(cells, cmap, f, origin, samples)
 
 

@@ -75,6 +75,8 @@ BIRTH_FIRST_CAP: int = 0
 BIRTH_FIRST_WINDINGS: int | None = None
 #: the BIC first pass's windings for cells new to the map (None: the ``[fit]`` windings, as above)
 FRESH_FIRST_WINDINGS: int | None = None
+#: the new cells' smallest row bucket (None: the fit's full bucket, whose programs the births fit has compiled)
+FRESH_BUCKET_ROWS: int | None = None
 _LOG_2PI = float(np.log(2 * np.pi))
 
 
@@ -465,8 +467,8 @@ def _batch_cells(members, keys, grid) -> RaggedCells:
 
 def update(online: OnlineMap, trajectories, *, decay: float = DEFAULT_DECAY, key: jax.Array | None = None,
            config=None, priors=None, resolution: float | None = None, radius: float | None = None, origin=None,
-           max_iter: int = 20, tol: float | None = None, births: bool = True, birth_iter: int = 5,
-           birth_max_iter: int = 20, skip_share: float | None = SKIP_SHARE, birth_gain: float | None = BIRTH_GAIN,
+           max_iter: int = 15, tol: float | None = None, births: bool = True, birth_iter: int = 3,
+           birth_max_iter: int = 15, skip_share: float | None = SKIP_SHARE, birth_gain: float | None = BIRTH_GAIN,
            birth_surprise: float | None = BIRTH_SURPRISE, progress: bool = False) -> OnlineMap:
     """Update a map with a new batch of trajectories from its sufficient statistics (module docstring).
 
@@ -477,12 +479,13 @@ def update(online: OnlineMap, trajectories, *, decay: float = DEFAULT_DECAY, key
     :param key: ``jax.random`` key for the k-means++ start of new cells (required).
     :param config: model configuration ([grid] min_count/min_speed, [priors], [fit]); ``resolution``,
         ``radius``, ``origin``: only to check that the batch is meant for the map's grid.
-    :param max_iter: most stepwise-EM iterations (20: an update need not converge, the next one goes on from
-        it; 20 scored as 50 on the ATC hours 9-11 -> 13, in less time); ``tol``: relative change of the objective
+    :param max_iter: most stepwise-EM iterations (15: an update need not converge, the next one goes on from
+        it; 20 scored as 50 on the ATC hours 9-11 -> 13, and 15 with ``birth_iter`` 3 as 20 with 5 on 9-11 + 13..16,
+        in less time: docs/scaling.md); ``tol``: relative change of the objective
         to stop (default the ``[fit] tol``).
     :param births: let visited cells gain components (:func:`update_with_births`: the cells are also fitted on
         the new samples alone, and per cell BIC keeps the stepwise result with or without the born components).
-        ``birth_iter``: most EM iterations of that fit, before and after its BIC choice (5; the born components
+        ``birth_iter``: most EM iterations of that fit, before and after its BIC choice (3; the born components
         are refined by the stepwise EM that follows); ``birth_max_iter``: most stepwise iterations from the
         birth start; ``birth_gain`` (nats, default 0; None: off): the birth run only in cells that pass
         :func:`birth_screen`; ``birth_surprise`` (None: off) a cheaper screen before the births fit
@@ -545,7 +548,8 @@ def update(online: OnlineMap, trajectories, *, decay: float = DEFAULT_DECAY, key
         cells = _batch_cells(members, fkeys, grid)
         cells = cells._replace(motion_ratio=(members.moving[fresh] / members.samples[fresh]).astype(np.float32))
         fitted = fit_cells(cells, members.samples[fresh], priors, fset, key, progress=progress,
-                           origin=(grid.origin_x, grid.origin_y), first_windings=FRESH_FIRST_WINDINGS)
+                           origin=(grid.origin_x, grid.origin_y), first_windings=FRESH_FIRST_WINDINGS,
+                           min_bucket_rows=FRESH_BUCKET_ROWS or max(1, int(fset.bucket_slots) // int(fset.row_length)))
         parts.append((map_keys(fitted.map, grid), fitted.map, fitted.stats))
     k = max(p[1].n_components for p in parts)
     parts = [(keys_, *_pad_components(m, st, k)) for keys_, m, st in parts]
