@@ -113,9 +113,12 @@ def main(argv: list[str] | None = None) -> int:
     print(table.to_string(index=False))
     print(summ.to_string(index=False))
     if a.out is not None:
+        from bayes_cliff.atomic import atomic_path
+
         a.out.mkdir(parents=True, exist_ok=True)
-        table.to_csv(a.out / "time_of_day.csv", index=False)
-        summ.to_csv(a.out / "time_of_day_summary.csv", index=False)
+        for frame, name in ((table, "time_of_day.csv"), (summ, "time_of_day_summary.csv")):
+            with atomic_path(a.out / name) as tmp:
+                frame.to_csv(tmp, index=False)
     return 0
 
 
