@@ -25,16 +25,10 @@ import pandas as pd
 DECAYS = (1.0, 0.5, 0.2, 0.05)
 
 
-def concat(parts) -> object:
-    """One :class:`~bayes_cliff.data.trajectories.Trajectories` from several (rows of every part)."""
-    from bayes_cliff.data.trajectories import Trajectories
-
-    return Trajectories(pd.concat([p.frame for p in parts], ignore_index=True), name="+".join(p.name for p in parts))
-
-
-def conditioned_maps(train: dict, decays, key, **fit_kw) -> dict:
-    """{(h, d): CliffMap}: for each hour h of ``train`` ({hour: Trajectories}), the map of the other hours updated
-    with hour h at decay d; ``fit_kw`` go to ``bc.fit`` (e.g. ``resolution``, ``config``)."""
+def conditioned_maps(train: dict, others: dict, decays, key, **fit_kw) -> dict:
+    """{(h, d): CliffMap}: for each hour h of ``train`` ({hour: Trajectories}), the map of ``others[h]`` (the
+    tracks of every other hour) updated with hour h at decay d; ``fit_kw`` go to ``bc.fit`` (e.g. ``resolution``,
+    ``config``)."""
     import jax
 
     import bayes_cliff as bc
@@ -42,8 +36,7 @@ def conditioned_maps(train: dict, decays, key, **fit_kw) -> dict:
 
     out = {}
     for h in sorted(train):
-        others = concat([train[o] for o in sorted(train) if o != h])
-        base = bc.fit(others, key=jax.random.fold_in(key, h), return_stats=True, progress=False, **fit_kw)
+        base = bc.fit(others[h], key=jax.random.fold_in(key, h), return_stats=True, progress=False, **fit_kw)
         for d in decays:
             out[(h, float(d))] = update(base, train[h], decay=float(d), key=jax.random.fold_in(key, 1000 + h)).map
     return out
@@ -81,6 +74,17 @@ def summary(table: pd.DataFrame) -> pd.DataFrame:
                  hours="count").reset_index())
 
 
+def _read_hours(atc: Path, hours) -> object:
+    """The ``_train`` files of ``hours`` read together, so that a person crossing an hour is one track (the
+    reader's rule for ATC's hourly files)."""
+    import bayes_cliff as bc
+
+    with tempfile.TemporaryDirectory() as tmp:
+        for h in hours:
+            (Path(tmp) / f"atc-1024-{h}_train.csv").symlink_to(atc / f"atc-1024-{h}_train.csv")
+        return bc.read(str(Path(tmp) / "*.csv"), "atc-1hz")
+
+
 def run(data_dir: Path, decays=DECAYS, seed: int = 0) -> tuple[pd.DataFrame, pd.DataFrame]:
     """The study on ATC (``data_dir``/atc): (per-hour table, summary)."""
     import jax
@@ -88,15 +92,14 @@ def run(data_dir: Path, decays=DECAYS, seed: int = 0) -> tuple[pd.DataFrame, pd.
     import bayes_cliff as bc
 
     atc = Path(data_dir) / "atc"
-    train_hours = sorted(int(p.name.split("-")[2].split("_")[0]) for p in atc.glob("atc-1024-*_train.csv"))
-    train = {h: bc.read(atc / f"atc-1024-{h}_train.csv", "atc-1hz") for h in train_hours}
-    test = {int(p.name.split("-")[2].split("_")[0]): bc.read(p, "atc-1hz") for p in atc.glob("atc-1024-*_test.csv")}
+    hour_of = lambda p: int(p.name.split("-")[2].split("_")[0])  # noqa: E731  atc-1024-H_train.csv
+    hours = sorted(hour_of(p) for p in atc.glob("atc-1024-*_train.csv"))
+    train = {h: bc.read(atc / f"atc-1024-{h}_train.csv", "atc-1hz") for h in hours}
+    others = {h: _read_hours(atc, [o for o in hours if o != h]) for h in hours}
+    test = {hour_of(p): bc.read(p, "atc-1hz") for p in atc.glob("atc-1024-*_test.csv")}
     key = jax.random.key(seed)
-    with tempfile.TemporaryDirectory() as tmp:  # the whole day read together: people crossing an hour are joined
-        for h in train_hours:
-            (Path(tmp) / f"atc-1024-{h}_train.csv").symlink_to(atc / f"atc-1024-{h}_train.csv")
-        all_day = bc.fit(bc.read(str(Path(tmp) / "*.csv"), "atc-1hz"), key=key, progress=False)
-    table = scores(conditioned_maps(train, decays, key), all_day, test)
+    all_day = bc.fit(_read_hours(atc, hours), key=key, progress=False)
+    table = scores(conditioned_maps(train, others, decays, key), all_day, test)
     return table, summary(table)
 
 

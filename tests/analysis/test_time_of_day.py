@@ -37,8 +37,9 @@ def test_hour_conditioned_map_scores_its_hour_better_than_the_all_day_map():
     train = {h: _hour(rng, a, 150, 10_000 * h, 3600.0 * h) for h, a in headings.items()}
     test = {h: _hour(rng, a, 40, 10_000 * h + 5_000, 3600.0 * h) for h, a in headings.items()}
     key = jax.random.key(0)
-    all_day = bc.fit(time_of_day.concat(list(train.values())), key=key, progress=False, resolution=1.0)
-    maps = time_of_day.conditioned_maps({0: train[0], 1: train[1], 2: train[2]}, (1.0, 0.05), key, resolution=1.0)
+    all_day = bc.fit(Trajectories.concat(list(train.values())), key=key, progress=False, resolution=1.0)
+    others = {h: Trajectories.concat([t for o, t in train.items() if o != h]) for h in train}
+    maps = time_of_day.conditioned_maps(train, others, (1.0, 0.05), key, resolution=1.0)
     table = time_of_day.scores(maps, all_day, test)
     same = table[(table["hour"] == 0) & (table["scored_on"] == "same")].set_index("decay", drop=False)
     base = float(same[same["map"] == "all day"]["loglik"].iloc[0])
