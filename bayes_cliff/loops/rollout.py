@@ -148,7 +148,6 @@ def rollout_loop_lasting(rng: np.random.Generator, xy0, speed0, heading0, cmap: 
     # the map followers: the last round(follow_share · samples) samples of every person blend with follow_beta
     follower = np.arange(samples) >= samples - round(par.get("follow_share", 0.0) * samples)
     betas = np.where(follower, par.get("follow_beta", 0.0), beta)
-    follower = betas != beta
     for i in range(len(speed0)):
         pos = np.repeat(xy0[i][None], samples, 0)
         last, heading, alive = pos.copy(), np.full(samples, heading0[i] % TWO_PI), np.ones(samples, bool)

@@ -298,11 +298,16 @@ def _ancestors(stays, samples: int, stratum=None):
     return base + j, jnp.repeat(has[:, 0], samples)
 
 
+def followers_of(par: Lasting, n: int, samples: int):
+    """(N,) bool: the map followers, the last round(``follow_share`` · samples) samples of every person
+    (stratified: the same count for everyone)."""
+    return jnp.arange(n) % samples >= samples - jnp.round(par.follow_share * samples)
+
+
 def particle_beta(par: Lasting, beta, n: int, samples: int):
-    """(N,) heading-blend sharpness of each particle [1/rad²]: the last round(``follow_share`` · samples) samples
-    of every person (stratified: the same count for everyone) use ``follow_beta``, the others ``beta``."""
-    followers = jnp.round(par.follow_share * samples)
-    return jnp.where(jnp.arange(n) % samples >= samples - followers, par.follow_beta, beta)
+    """(N,) heading-blend sharpness of each particle [1/rad²]: ``follow_beta`` for the map followers
+    (:func:`followers_of`), ``beta`` for the others."""
+    return jnp.where(followers_of(par, n, samples), par.follow_beta, beta)
 
 
 def lasting_step(rmap: RolloutMap, par: Lasting, carry, draw, *, dt, beta, samples: int):
@@ -368,7 +373,7 @@ def lasting_step(rmap: RolloutMap, par: Lasting, carry, draw, *, dt, beta, sampl
         new_z = (pick[..., None] * cand_z).sum(0)
         stays = alive_now & ok.any(0)
         if par.resample:
-            anc, has = _ancestors(stays, samples, (beta_p != beta) if par.followers else None)
+            anc, has = _ancestors(stays, samples, followers_of(par, n, samples) if par.followers else None)
             take = alive_now & ~stays & has
             nxt = jnp.where(take[:, None], nxt[anc], nxt)
             new_heading = jnp.where(take, new_heading[anc], new_heading)
