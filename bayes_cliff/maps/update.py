@@ -467,8 +467,8 @@ def _batch_cells(members, keys, grid) -> RaggedCells:
 
 def update(online: OnlineMap, trajectories, *, decay: float = DEFAULT_DECAY, key: jax.Array | None = None,
            config=None, priors=None, resolution: float | None = None, radius: float | None = None, origin=None,
-           max_iter: int = 15, tol: float | None = None, births: bool = True, birth_iter: int = 3,
-           birth_max_iter: int = 15, skip_share: float | None = SKIP_SHARE, birth_gain: float | None = BIRTH_GAIN,
+           max_iter: int = 10, tol: float | None = None, births: bool = True, birth_iter: int = 3,
+           birth_max_iter: int = 10, skip_share: float | None = SKIP_SHARE, birth_gain: float | None = BIRTH_GAIN,
            birth_surprise: float | None = BIRTH_SURPRISE, progress: bool = False) -> OnlineMap:
     """Update a map with a new batch of trajectories from its sufficient statistics (module docstring).
 
@@ -479,9 +479,10 @@ def update(online: OnlineMap, trajectories, *, decay: float = DEFAULT_DECAY, key
     :param key: ``jax.random`` key for the k-means++ start of new cells (required).
     :param config: model configuration ([grid] min_count/min_speed, [priors], [fit]); ``resolution``,
         ``radius``, ``origin``: only to check that the batch is meant for the map's grid.
-    :param max_iter: most stepwise-EM iterations (15: an update need not converge, the next one goes on from
-        it; 20 scored as 50 on the ATC hours 9-11 -> 13, and 15 with ``birth_iter`` 3 as 20 with 5 on 9-11 + 13..16,
-        in less time: docs/scaling.md); ``tol``: relative change of the objective
+    :param max_iter: most stepwise-EM iterations (10: an update need not converge, the next one goes on from
+        it; 20 scored as 50 on the ATC hours 9-11 -> 13, 15 with ``birth_iter`` 3 as 20 with 5 on 9-11 + 13..16,
+        and 10 / ``birth_max_iter`` 10 as 15 / 15 there, each in less time: docs/scaling.md); ``tol``: relative
+        change of the objective
         to stop (default the ``[fit] tol``).
     :param births: let visited cells gain components (:func:`update_with_births`: the cells are also fitted on
         the new samples alone, and per cell BIC keeps the stepwise result with or without the born components).
