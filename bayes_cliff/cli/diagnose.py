@@ -4,7 +4,9 @@ The cells are drawn (``--seed``) to span sparse and dense ones (:func:`bayes_cli
 runs on the model restricted to the map's components with each cell's likelihood raised to the power s = n_eff / n
 (evidence counted by people, ``--per-person``, as the default Laplace map counts it: both describe the same
 posterior), one chain per (cell, chain) vmapped, every chain started at the map, and every draw relabelled to the
-map's components (:mod:`bayes_cliff.maps.relabel`), as the map's own draws are. Written to ``--out DIR``:
+map's components by whole components (:mod:`bayes_cliff.maps.relabel`), as the map's own draws are. Cells whose
+chains did not mix (an R-hat above 1.01) are rerun once with replica exchange (``--tempering``) and optionally
+longer (``--rerun-length``; :func:`bayes_cliff.maps.nuts.fit_nuts_rerun`). Written to ``--out DIR``:
 ``diagnose.nc`` (the NUTS DataTree, with a group ``comparison``: per component the NUTS and map posterior sd of μθ
 and μρ) and ``diagnose.png`` (map sd against NUTS sd per component). A point map (no draws) gets the NUTS-only
 diagnostics: the sd ratios are null, and a warning says so.
@@ -18,6 +20,11 @@ from pathlib import Path
 
 from bayes_cliff.cli import common
 from bayes_cliff.errors import DataWarning, InputError, SettingsError
+
+#: default ``--rerun-length`` (1: the rerun of a cell that did not mix is as long as the plain run) and
+#: ``--tempering`` (the replica-exchange ladder :data:`bayes_cliff.maps.nuts.LADDER`): docs/bayesian-maps.md
+RERUN_LENGTH = 1
+TEMPERING = "1,0.6,0.36,0.22"
 
 HELP = "NUTS on a few cells of the map's data vs the map's posterior: R-hat, ESS, posterior sd ratios (ArviZ)"
 
@@ -35,6 +42,12 @@ def add_arguments(parser) -> None:
     parser.add_argument("--per-person", type=float, default=None, metavar="P",
                         help="count each cell's evidence as P observations per person, as the map's posterior does "
                         "(default: the Laplace map's default, 1; 0: rows independent)")
+    parser.add_argument("--rerun-length", type=int, default=RERUN_LENGTH, metavar="L",
+                        help="rerun the cells whose NUTS did not mix (an R-hat above 1.01) once with twice the "
+                        f"warm-up and L times the draws, thinned by L (default {RERUN_LENGTH}: no longer)")
+    parser.add_argument("--tempering", default=TEMPERING, metavar="B,B,..",
+                        help="inverse temperatures of replica exchange for that rerun, 1 first and decreasing "
+                        f"(default {TEMPERING}: 4x its cost; 1: none, and with --rerun-length 1 no rerun)")
     parser.add_argument("--model", metavar="TOML", help="model configuration the map was fitted with ([priors])")
     common.add_seed(parser)
     common.add_json(parser, help="print one line of JSON: cells, share_r_hat_ok, ess_bulk_min, sd_ratio_median, "
@@ -43,9 +56,19 @@ def add_arguments(parser) -> None:
 
 
 def _check(args) -> None:
-    for name in ("cells", "warmup", "samples", "chains"):
+    for name in ("cells", "warmup", "samples", "chains", "rerun_length"):
         if getattr(args, name) < 1:
-            raise SettingsError(f"--{name} must be >= 1 (got {getattr(args, name)})")
+            raise SettingsError(f"--{name.replace('_', '-')} must be >= 1 (got {getattr(args, name)})")
+    try:
+        args.ladder = tuple(float(b) for b in str(args.tempering).split(","))
+    except ValueError:
+        raise SettingsError(f"--tempering must be comma-separated numbers, got {args.tempering!r}") from None
+    from bayes_cliff.maps.nuts import check_temperatures
+
+    try:
+        check_temperatures(args.ladder)
+    except SettingsError as err:
+        raise SettingsError(f"--tempering: {err}") from None
     if args.per_person is not None and not args.per_person >= 0:
         raise SettingsError(f"--per-person must be >= 0 (got {args.per_person})")
     if args.out and Path(args.out).exists() and not Path(args.out).is_dir():
@@ -151,9 +174,10 @@ def diagnose(args) -> dict:
     idx = nuts.pick_cells(cells.counts, args.cells, k_pick)
     per_person = laplace.PER_PERSON if args.per_person is None else (args.per_person or None)
     _, scale = laplace.effective_counts(cells, per_person)
-    dt = nuts.fit_nuts(cells, idx, priors, k_nuts, num_warmup=args.warmup, num_samples=args.samples,
-                       num_chains=args.chains, init=cmap, scale=scale[idx],
-                       progress_bar=not getattr(args, "quiet", False))
+    dt = nuts.fit_nuts_rerun(cells, idx, priors, k_nuts, temperatures=getattr(args, "ladder", nuts.LADDER),
+                             longer=getattr(args, "rerun_length", RERUN_LENGTH), num_warmup=args.warmup,
+                             num_samples=args.samples, num_chains=args.chains, init=cmap, scale=scale[idx],
+                             progress_bar=not getattr(args, "quiet", False))
     table = nuts.compare_sd(dt, cmap if cmap.is_posterior else None, idx)
     mix, agree = nuts.mixing(dt), nuts.sd_agreement(table)
     res = {"cells": [int(i) for i in idx], "counts": [int(c) for c in np.asarray(cells.counts)[idx]],
@@ -161,7 +185,9 @@ def diagnose(args) -> dict:
            "ess_bulk_min": mix["ess_bulk_min"], "share_ess_ok": mix["share_ess_ok"], **agree,
            "map_posterior": bool(cmap.is_posterior), "relabelled_draws": int(dt["posterior"].attrs["relabelled_draws"]),
            "divergences": int(np.asarray(dt["sample_stats"]["diverging"]).sum()),
-           "likelihood_power": [round(float(v), 4) for v in scale[idx]]}
+           "likelihood_power": [round(float(v), 4) for v in scale[idx]],
+           "rerun_cells": list(dt["posterior"].attrs.get("rerun_cells", [])),
+           "swap_accept": list(dt["posterior"].attrs.get("swap_accept", []))}
     if args.heldout:
         res["ppc_cover90"], res["ppc_n_obs"] = _ppc_cover90(cmap, args.heldout, args.format, k_ppc)
     if args.out:
@@ -182,6 +208,9 @@ def run(args) -> int:
     print(f"cells     {clean['cells']} ({clean['counts']} observations)")
     print(f"mixing    R-hat <= 1.01 on {clean['share_r_hat_ok']} of {clean['n_params']} parameters (max "
           f"{clean['r_hat_max']}); bulk ESS min {clean['ess_bulk_min']}; {clean['divergences']} divergences")
+    if clean["rerun_cells"]:
+        print(f"rerun     cells {clean['rerun_cells']} did not mix and were rerun (--rerun-length, --tempering; "
+              f"swap acceptance {clean['swap_accept']})")
     print(f"posterior map sd / NUTS sd: median {clean['sd_ratio_median']}, within x1.5: "
           f"{clean['sd_ratio_within_1_5']}" + ("" if clean["map_posterior"] else " (point map: no draws)"))
     if "ppc_cover90" in clean:

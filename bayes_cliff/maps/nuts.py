@@ -4,8 +4,11 @@
 cells. Each (cell, chain) is one NUTS chain of its own (own step size, own dense mass matrix), all of them vmapped
 in one jitted program built from :func:`numpyro.infer.hmc.hmc`; cells are run in buckets of similar size
 (:func:`size_buckets`). Every chain starts at the map (posterior mean, prior-only slots left out) plus a small
-jitter, so all chains share the map's labelling; draws are then relabelled to the map's components
-(:mod:`bayes_cliff.maps.relabel`), as the map's own draws are in :func:`compare_sd`. The target is the model of
+jitter, so all chains share the map's labelling; draws are then relabelled to the map's components by whole
+components (:mod:`bayes_cliff.maps.relabel`, ``cost="kl"``), as the map's own draws are in :func:`compare_sd`.
+``temperatures`` runs replica exchange (parallel tempering over likelihood powers, :func:`_swap`);
+:func:`fit_nuts_rerun` reruns the cells whose plain chains did not mix, longer (thinned) and optionally tempered.
+The target is the model of
 :func:`~bayes_cliff.maps.model.cell_model` restricted to the map's slots, with each cell's likelihood raised to a
 power s (:func:`tempered_model`): s = n_eff / n reproduces the posterior the Laplace map describes when it counts
 evidence by people (:func:`bayes_cliff.maps.laplace.effective_counts`), s = 1 the posterior with independent
@@ -85,8 +88,37 @@ class _Lanes(NamedTuple):
     scale: jax.Array  # (L,)
 
 
-def _sampler(priors: Priors, num_warmup: int, target_accept: float, dense_mass: bool, max_tree_depth: int):
-    """(init(keys, u0, lanes), advance(state, lanes, n)) of per-lane NUTS, jitted and vmapped over lanes."""
+def _swap(state, lanes: _Lanes, gen, n_temps: int, parity, key):
+    """One replica-exchange sweep: lanes are (group, temperature) with the temperature fastest; the pairs
+    (t, t + 1) with t ≡ ``parity`` (mod 2) propose to swap positions, accepted with probability
+    min(1, exp(U_t(z_t) + U_t+1(z_t+1) − U_t(z_t+1) − U_t+1(z_t))) (U: each lane's tempered potential).
+    Each lane keeps its own step size and mass matrix. Returns (state, (L,) bool: the pair (t, t + 1) that lane t
+    leads swapped)."""
+    n = lanes.mask.shape[0]
+    lane = jnp.arange(n)
+    t = lane % n_temps
+    up = (t % 2 == parity) & (t + 1 < n_temps)
+    down = ((t + 1) % 2 == parity) & (t >= 1)
+    partner = jnp.where(up, lane + 1, jnp.where(down, lane - 1, lane))
+    z_p = jax.tree.map(lambda v: v[partner], state.z)
+    u_p, g_p = jax.vmap(lambda ln, z: jax.value_and_grad(gen(*ln))(z))(tuple(lanes), z_p)
+    d = state.potential_energy - u_p  # U_lane(z_lane) − U_lane(z_partner)
+    lower = jnp.where(down, partner, lane)
+    log_u = jnp.log(jax.random.uniform(key, (n,)))[lower]  # one uniform per pair
+    accept = (partner != lane) & (log_u < d + d[partner])
+
+    def pick(old, new):
+        return jnp.where(accept.reshape((n,) + (1,) * (old.ndim - 1)), new, old)
+
+    state = state._replace(z=jax.tree.map(pick, state.z, z_p), z_grad=jax.tree.map(pick, state.z_grad, g_p),
+                           potential_energy=pick(state.potential_energy, u_p))
+    return state, accept & up
+
+
+def _sampler(priors: Priors, num_warmup: int, target_accept: float, dense_mass: bool, max_tree_depth: int,
+             n_temps: int = 1):
+    """(init(keys, u0, lanes), advance(state, lanes, key, n)) of per-lane NUTS, jitted and vmapped over lanes;
+    with ``n_temps`` > 1 a replica-exchange sweep (:func:`_swap`) follows every NUTS step (parities alternate)."""
     from numpyro.infer.hmc import hmc
 
     gen, _ = _one_cell(priors)
@@ -99,23 +131,36 @@ def _sampler(priors: Priors, num_warmup: int, target_accept: float, dense_mass: 
     def advance_one(state, lane, n: int):
         def step(s, _):
             s = sample_kernel(s, model_args=tuple(lane))
-            return s, (s.z, s.diverging, s.num_steps, s.energy)
+            return s, (s.z, s.diverging, s.num_steps, s.energy, jnp.zeros((), bool))
 
         return jax.lax.scan(step, state, None, length=n)
 
+    def advance_tempered(state, lanes, key, n: int):
+        kernel = jax.vmap(lambda st, ln: sample_kernel(st, model_args=tuple(ln)))
+
+        def step(s, i):
+            s, acc = _swap(kernel(s, lanes), lanes, gen, n_temps, i % 2, jax.random.fold_in(key, i))
+            return s, (s.z, s.diverging, s.num_steps, s.energy, acc)
+
+        state, out = jax.lax.scan(step, state, jnp.arange(n))
+        return state, jax.tree.map(lambda v: jnp.swapaxes(v, 0, 1), out)  # (n, L, ...) -> (L, n, ...)
+
     init = jax.jit(jax.vmap(init_one))
-    advance = jax.jit(jax.vmap(advance_one, in_axes=(0, 0, None)), static_argnums=2)
-    return init, advance
+    if n_temps > 1:
+        return init, jax.jit(advance_tempered, static_argnums=3)
+    plain = jax.jit(jax.vmap(advance_one, in_axes=(0, 0, None)), static_argnums=2)
+    return init, lambda state, lanes, key, n: plain(state, lanes, n)
 
 
 def _run_lanes(priors, lanes: _Lanes, u0: dict, key, *, num_warmup, num_samples, target_accept, dense_mass,
-               max_tree_depth, progress_bar, chunk: int = 100):
+               max_tree_depth, progress_bar, n_temps: int = 1, chunk: int = 100):
     """Warm-up then sampling of every lane, ``chunk`` iterations per jitted call (tqdm over them):
-    (unconstrained draws {site: (L, D, ...)}, extra fields {name: (L, D)})."""
+    (unconstrained draws {site: (L, D, ...)}, extra fields {name: (L, D)}; ``swapped``: replica exchanges)."""
     from tqdm.auto import tqdm
 
-    init, advance = _sampler(priors, num_warmup, target_accept, dense_mass, max_tree_depth)
+    init, advance = _sampler(priors, num_warmup, target_accept, dense_mass, max_tree_depth, n_temps)
     n_lanes = lanes.mask.shape[0]
+    k_swap = jax.random.fold_in(key, 7919)
     state = init(jax.random.split(key, n_lanes), u0, lanes)
     total = num_warmup + num_samples
     draws, extra = [], []
@@ -123,15 +168,15 @@ def _run_lanes(priors, lanes: _Lanes, u0: dict, key, *, num_warmup, num_samples,
         done = 0
         while done < total:  # warm-up chunks end at num_warmup exactly, so no draw mixes the two phases
             n = min(chunk, num_warmup - done) if done < num_warmup else min(chunk, total - done)
-            state, (z, div, steps, energy) = advance(state, lanes, n)
+            state, (z, div, steps, energy, swapped) = advance(state, lanes, jax.random.fold_in(k_swap, done), n)
             if done >= num_warmup:
                 draws.append(jax.device_get(z))
-                extra.append((np.asarray(div), np.asarray(steps), np.asarray(energy)))
+                extra.append((np.asarray(div), np.asarray(steps), np.asarray(energy), np.asarray(swapped)))
             done += n
             bar.update(n)
     z = {name: np.concatenate([d[name] for d in draws], 1) for name in draws[0]}
     fields = {name: np.concatenate([e[i] for e in extra], 1)
-              for i, name in enumerate(("diverging", "num_steps", "energy"))}
+              for i, name in enumerate(("diverging", "num_steps", "energy", "swapped"))}
     return z, fields
 
 
@@ -189,14 +234,19 @@ def _to_chains(samples: dict, n_cells: int, n_chains: int) -> dict:
     return out
 
 
-def relabel_samples(samples: dict, reference: CliffMap, active: np.ndarray, theta_ref) -> tuple[dict, RelabelInfo]:
+def relabel_samples(samples: dict, reference: CliffMap, active: np.ndarray, theta_ref, *,
+                    cost: str = "kl") -> tuple[dict, RelabelInfo]:
     """NUTS samples (chain, draw, ...) with every draw's components matched to ``reference`` (the start map)
-    by :func:`bayes_cliff.maps.relabel.relabel_permutation`; ``mu_theta_offset`` is recomputed against the
-    relabelled slot's reference heading. Component-first sites (K, C, ...) are permuted on their component axis."""
+    by :func:`bayes_cliff.maps.relabel.relabel_permutation` (``cost="kl"``: whole components, weights, means and
+    covariances; ``"means"``: means only); ``mu_theta_offset`` is recomputed against the relabelled slot's
+    reference heading. Component-first sites (K, C, ...) are permuted on their component axis."""
     ref_m, ref_c = np.asarray(reference.means, np.float64), np.asarray(reference.covs, np.float64)
     ref_var = np.stack([ref_c[..., 0, 0], ref_c[..., 1, 1]], -1)
     rho_cm = np.swapaxes(samples["mu_rho"], -1, -2)  # (chain, draw, C, K)
-    perm, info = relabel_permutation(samples["mu_theta"], rho_cm, ref_m[..., 0], ref_m[..., 1], ref_var, active)
+    ref_w = np.asarray(reference.weights, np.float64)
+    perm, info = relabel_permutation(samples["mu_theta"], rho_cm, ref_m[..., 0], ref_m[..., 1], ref_var, active,
+                                     cost=cost, covs=samples["cov"], ref_covs=ref_c, weights=samples["weights"],
+                                     ref_weights=ref_w)
     out = dict(samples)
     for name in ("weights", "mu_theta", "cov"):  # cell-major (chain, draw, C, K, ...)
         out[name] = apply_permutation(samples[name], perm, 3)
@@ -254,6 +304,13 @@ def _lane_starts(model, args, kwargs, sites, lane_cell: np.ndarray, key, jitter:
     return out
 
 
+def check_temperatures(temperatures) -> np.ndarray:
+    beta = np.atleast_1d(np.asarray(temperatures, np.float64))
+    if not (beta[0] == 1.0 and np.isfinite(beta).all() and (beta > 0).all() and (np.diff(beta) < 0).all()):
+        raise SettingsError(f"temperatures must start at 1 and decrease, all > 0, got {beta.tolist()}")
+    return beta
+
+
 def fit_nuts(
     cells,
     cell_indices,
@@ -273,6 +330,8 @@ def fit_nuts(
     dense_mass: bool = True,
     max_tree_depth: int = 8,
     chain_method: str | None = None,
+    temperatures=(1.0,),
+    thin: int = 1,
 ):
     """NUTS on a handful of cells -> ArviZ ``xarray.DataTree`` with dims (chain, draw, cell, component, ...).
 
@@ -289,6 +348,12 @@ def fit_nuts(
         a busy component).
     :param scale: (C,) power of each cell's likelihood (:func:`tempered_model`; the Laplace map's
         s = n_eff / n from :func:`bayes_cliff.maps.laplace.effective_counts`); None: 1 (rows independent).
+    :param temperatures: inverse temperatures β of replica exchange (parallel tempering), 1 first, then
+        decreasing (e.g. ``(1, 0.6, 0.36, 0.22)``): every chain runs one replica per β on the likelihood raised to
+        β·s, neighbouring replicas propose to swap positions after every NUTS step, and only the β = 1 replica is
+        kept (T times the cost; ``posterior.attrs["swap_accept"]``: acceptance per neighbouring pair). Default
+        ``(1.0,)``: plain NUTS.
+    :param thin: keep every ``thin``-th of the ``num_samples`` draws of each chain.
     :param chain_method: ignored (kept for callers of the earlier version: the chains are always vmapped).
 
     Posterior variables: the model's sites (``weights``, ``mu_theta_offset``, ``mu_rho``, ``precision_tril``) and
@@ -313,16 +378,26 @@ def fit_nuts(
     s = np.ones(len(idx)) if scale is None else np.asarray(scale, np.float64).reshape(len(idx))
     if not (np.isfinite(s) & (s > 0)).all():
         raise SettingsError(f"scale (the likelihood powers) must be finite and > 0, got {s.tolist()}")
-    lane_cell = np.repeat(np.arange(len(idx)), num_chains)
+    beta = check_temperatures(temperatures)
+    n_t = len(beta)
+    lane_cell = np.repeat(np.arange(len(idx)), num_chains * n_t)  # lanes (cell, chain, temperature)
+    lane_beta = np.tile(beta, len(idx) * num_chains)
     lanes = _Lanes(values[lane_cell], mask[lane_cell], jnp.asarray(theta_ref)[lane_cell],
-                   jnp.asarray(used)[lane_cell], jnp.asarray(s[lane_cell], jnp.float32))
+                   jnp.asarray(used)[lane_cell], jnp.asarray(s[lane_cell] * lane_beta, jnp.float32))
     model = partial(tempered_model, priors=priors)
     u0 = _lane_starts(model, (values, mask), {"theta_ref": theta_ref, "slots": jnp.asarray(used)}, sites, lane_cell,
                       k_jitter, jitter)
     z, extra = _run_buckets(priors, lanes, u0, np.asarray(sub_cells.counts)[lane_cell], k_run,
                             num_warmup=num_warmup, num_samples=num_samples, target_accept=target_accept,
-                            dense_mass=dense_mass, max_tree_depth=max_tree_depth, progress_bar=progress_bar)
-    samples = _to_chains(_constrain(priors, lanes, z), len(idx), num_chains)
+                            dense_mass=dense_mass, max_tree_depth=max_tree_depth, progress_bar=progress_bar,
+                            n_temps=n_t)
+    if thin < 1:
+        raise SettingsError(f"thin must be >= 1, got {thin}")
+    z, extra = {n: v[:, ::thin] for n, v in z.items()}, {n: v[:, ::thin] for n, v in extra.items()}
+    swapped = extra.pop("swapped").reshape(len(idx), num_chains, n_t, -1)
+    keep = np.flatnonzero(lane_beta == 1.0)  # the β = 1 replica of every (cell, chain)
+    z, extra = {n: v[keep] for n, v in z.items()}, {n: v[keep] for n, v in extra.items()}
+    samples = _to_chains(_constrain(priors, _Lanes(*(a[keep] for a in lanes)), z), len(idx), num_chains)
     extra = {n: np.moveaxis(v.reshape(len(idx), num_chains, -1), 0, 2) for n, v in extra.items()}  # (chain, draw, C)
     n_changed = 0
     if relabel:
@@ -330,6 +405,10 @@ def fit_nuts(
         n_changed = info.n_changed
     dt = _datatree(samples, extra, idx, priors.n_components, active, slots == "active", sub_cells.counts)
     dt["posterior"].attrs["relabelled_draws"] = int(n_changed)
+    if n_t > 1:  # a pair (t, t+1) proposes every second step: acceptance = swaps / proposals
+        rate = swapped[:, :, :-1].sum((0, 1, 3)) / max(1, len(idx) * num_chains * swapped.shape[-1] // 2)
+        dt["posterior"].attrs["temperatures"] = [float(b) for b in beta]
+        dt["posterior"].attrs["swap_accept"] = [round(float(r), 4) for r in rate]
     dt["constant_data"] = dt["constant_data"].to_dataset().assign(scale=("cell", s))
     return dt
 
@@ -339,31 +418,107 @@ def fit_nuts(
 MIXING_VARS = ("weights", "mu_theta", "mu_rho", "cov")
 
 
-def mixing(dt, r_hat_max: float = 1.01) -> dict:
-    """R-hat and bulk ESS of every scalar of :data:`MIXING_VARS` in the active slots of a :func:`fit_nuts`
-    DataTree: ``n_params``, ``share_r_hat_ok`` (share with R-hat ≤ ``r_hat_max``), ``r_hat_max``, ``ess_bulk_min``,
-    ``share_ess_ok`` (bulk ESS ≥ 400). A weight of a one-component cell is constant (1) and left out."""
+def _param_diagnostics(dt) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(R-hat, bulk ESS, cell position) of every finite scalar of :data:`MIXING_VARS` in the active slots."""
     import arviz as az
 
     post = dt["posterior"].to_dataset()[list(MIXING_VARS)]
     act = dt["constant_data"]["active"].to_numpy()
     n_act = act.sum(1)
     rh, ess = az.rhat(post), az.ess(post, method="bulk")
-    r_all, e_all = [], []
+    r_all, e_all, c_all = [], [], []
     for name in MIXING_VARS:
         r, e = np.asarray(rh[name].transpose("cell", "component", ...)), np.asarray(
             ess[name].transpose("cell", "component", ...))
         keep = act if name != "weights" else act & (n_act[:, None] > 1)
+        pos = np.broadcast_to(np.arange(len(act)).reshape((-1,) + (1,) * (r.ndim - 1)), r.shape)
         r_all.append(r[keep].reshape(-1))
         e_all.append(e[keep].reshape(-1))
-    r, e = np.concatenate(r_all), np.concatenate(e_all)
+        c_all.append(pos[keep].reshape(-1))
+    r, e, c = np.concatenate(r_all), np.concatenate(e_all), np.concatenate(c_all)
     ok = np.isfinite(r) & np.isfinite(e)
-    r, e = r[ok], e[ok]
+    return r[ok], e[ok], c[ok]
+
+
+def _summary(r, e, r_hat_max: float) -> dict:
     if not len(r):
         return {"n_params": 0, "share_r_hat_ok": float("nan"), "r_hat_max": float("nan"),
                 "ess_bulk_min": float("nan"), "share_ess_ok": float("nan")}
     return {"n_params": int(len(r)), "share_r_hat_ok": float(np.mean(r <= r_hat_max)), "r_hat_max": float(r.max()),
             "ess_bulk_min": float(e.min()), "share_ess_ok": float(np.mean(e >= 400))}
+
+
+def mixing(dt, r_hat_max: float = 1.01) -> dict:
+    """R-hat and bulk ESS of every scalar of :data:`MIXING_VARS` in the active slots of a :func:`fit_nuts`
+    DataTree: ``n_params``, ``share_r_hat_ok`` (share with R-hat ≤ ``r_hat_max``), ``r_hat_max``, ``ess_bulk_min``,
+    ``share_ess_ok`` (bulk ESS ≥ 400). A weight of a one-component cell is constant (1) and left out."""
+    r, e, _ = _param_diagnostics(dt)
+    return _summary(r, e, r_hat_max)
+
+
+def mixing_by_cell(dt, r_hat_max: float = 1.01) -> pd.DataFrame:
+    """:func:`mixing` per cell of a :func:`fit_nuts` DataTree (one row per cell, column ``cell`` its index)."""
+    r, e, c = _param_diagnostics(dt)
+    cells = dt["posterior"]["cell"].to_numpy()
+    return pd.DataFrame([{"cell": int(cell), **_summary(r[c == i], e[c == i], r_hat_max)}
+                         for i, cell in enumerate(cells)])
+
+
+#: a replica-exchange ladder (inverse temperatures) for ``fit_nuts(temperatures=...)`` / :func:`fit_nuts_rerun`:
+#: swap acceptance 0.14-0.49 between its rungs on the ATC diagnose cells (docs/bayesian-maps.md)
+LADDER = (1.0, 0.6, 0.36, 0.22)
+
+
+def _merge_cells(plain, tempered, idx: np.ndarray):
+    """``plain`` with the cells of ``tempered`` replaced by its (same chains, draws, components)."""
+    import xarray as xr
+
+    out = plain.copy()
+    redo = tempered["posterior"]["cell"].to_numpy()
+    for group in ("posterior", "sample_stats", "constant_data"):
+        a, b = plain[group].to_dataset(), tempered[group].to_dataset()
+        merged = xr.concat([a.drop_sel(cell=redo), b], "cell", data_vars="all").reindex(cell=idx)
+        out[group] = merged.assign_attrs(a.attrs)
+    return out
+
+
+def fit_nuts_rerun(cells, cell_indices, priors: Priors | None = None, key: jax.Array | None = None, *,
+                   temperatures=LADDER, longer: int = 1, r_hat_max: float = 1.01, **kw):
+    """:func:`fit_nuts`, then the cells where it did not mix (an R-hat above ``r_hat_max``) once more, their draws
+    replacing the plain ones: with replica exchange over ``temperatures`` (T times the cost) and, with ``longer``
+    L > 1, twice the warm-up and L times the draws thinned by L (the same number of draws, about L times the
+    effective ones when the chains are slow). ``posterior.attrs``: ``rerun_cells``, ``rerun_length`` and, with
+    tempering, ``temperatures``, ``swap_accept``."""
+    if key is None:
+        raise SettingsError("fit_nuts needs a jax.random key (key=jax.random.key(seed))")
+    if int(longer) != longer or longer < 1:
+        raise SettingsError(f"longer must be an integer >= 1, got {longer}")
+    longer = int(longer)
+    idx = np.atleast_1d(np.asarray(cell_indices, np.int64))
+    dt = fit_nuts(cells, idx, priors, key, **kw)
+    per_cell = mixing_by_cell(dt, r_hat_max)
+    redo = per_cell["cell"].to_numpy()[per_cell["r_hat_max"].to_numpy() > r_hat_max]
+    tempered = len(check_temperatures(temperatures)) > 1
+    if not (tempered or longer > 1):
+        redo = redo[:0]
+    dt["posterior"].attrs.update(rerun_cells=[int(c) for c in redo], rerun_length=longer)
+    if not len(redo):
+        return dt
+    pos = np.flatnonzero(np.isin(idx, redo))
+    sub_kw = dict(kw)
+    if kw.get("scale") is not None:
+        sub_kw["scale"] = np.asarray(kw["scale"], np.float64).reshape(len(idx))[pos]
+    if longer > 1:
+        sub_kw.update(num_warmup=2 * kw.get("num_warmup", 1000), num_samples=longer * kw.get("num_samples", 1000),
+                      thin=longer)
+    hot = fit_nuts(cells, redo, priors, jax.random.fold_in(key, 1), temperatures=temperatures, **sub_kw)
+    out = _merge_cells(dt, hot, idx)
+    out["posterior"].attrs["relabelled_draws"] = (int(dt["posterior"].attrs["relabelled_draws"])
+                                                  + int(hot["posterior"].attrs["relabelled_draws"]))
+    for name in ("temperatures", "swap_accept"):
+        if name in hot["posterior"].attrs:
+            out["posterior"].attrs[name] = hot["posterior"].attrs[name]
+    return out
 
 
 def compare_sd(dt, posterior: CliffMap | None, cell_indices) -> pd.DataFrame:

@@ -3,8 +3,11 @@ likelihood (exact potential; sd × 1/√s); size buckets; input checks."""
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import arviz as az
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -95,3 +98,58 @@ def test_each_cell_is_its_own_chain_and_power_s_widens_by_one_over_sqrt_s(svi_pr
     assert abs(rho.mean(0)[1] - rho.mean(0)[0]) < 3 * rho.std(0)[1] / np.sqrt(200)
     np.testing.assert_allclose(dt["constant_data"]["scale"].values, [1.0, 0.25])
     assert float(az.rhat(dt, var_names=["mu_rho"])["mu_rho"].isel(component=0).max()) < 1.02
+
+
+class _FakeState(NamedTuple):
+    z: dict
+    z_grad: dict
+    potential_energy: jax.Array
+
+
+def test_replica_swap_accepts_by_the_exchange_ratio():
+    """Two groups × temperatures (1, 0.5) on U_β(x) = β x²/2: a pair swaps with probability
+    min(1, exp((β0 − β1)(U(x0) − U(x1)))), and a swapped lane carries the partner's position, potential and
+    gradient at its own temperature."""
+    from bayes_cliff.maps.nuts import _Lanes, _swap
+
+    def gen(values, mask, theta_ref, slots, scale):
+        return lambda z: scale * 0.5 * jnp.sum(z["x"] ** 2)
+
+    beta = jnp.array([1.0, 0.5, 1.0, 0.5])
+    lanes = _Lanes(jnp.zeros((4, 1, 2)), jnp.zeros((4, 1), bool), jnp.zeros((4, 1)), jnp.ones((4, 1), bool), beta)
+    x = jnp.array([[3.0], [0.0], [1.0], [2.0]])  # group 0: the cold lane sits higher: always swaps
+    state = _FakeState({"x": x}, {"x": beta[:, None] * x}, 0.5 * beta * x[:, 0] ** 2)
+    new, led = _swap(state, lanes, gen, 2, 0, jax.random.key(0))
+    np.testing.assert_allclose(new.z["x"][:2, 0], [0.0, 3.0])
+    np.testing.assert_allclose(new.potential_energy[:2], [0.0, 0.5 * 0.5 * 9.0])
+    np.testing.assert_allclose(new.z_grad["x"][:2, 0], [0.0, 1.5])
+    assert bool(led[0]) and not bool(led[1])  # lane 0 leads the pair (0, 1)
+    # group 1: exp(0.5 (U(1) − U(2))) = exp(−0.75) = 0.472; the frequency over many keys
+    keys = jax.random.split(jax.random.key(1), 4000)
+    swaps = jax.vmap(lambda k: _swap(state, lanes, gen, 2, 0, k)[1][2])(keys)
+    assert abs(float(swaps.mean()) - np.exp(-0.75)) < 0.03
+    # parity 1 with two temperatures: no pair, nothing moves
+    same, led = _swap(state, lanes, gen, 2, 1, jax.random.key(0))
+    np.testing.assert_array_equal(same.z["x"], x)
+    assert not bool(led.any())
+
+
+@pytest.mark.slow
+def test_replica_exchange_keeps_the_cold_posterior_thins_and_replaces_only_rerun_cells(svi_problem):
+    from bayes_cliff.maps.nuts import _merge_cells
+
+    cells, init, _, _ = svi_problem
+    plain = fit_nuts(cells.take([4, 4]), [0, 1], PRIORS, jax.random.key(5), num_warmup=300, num_samples=400,
+                     num_chains=2, init=init.take([4, 4]), scale=np.array([1.0, 0.25]))
+    hot = fit_nuts(cells.take([4, 4]), [1], PRIORS, jax.random.key(6), num_warmup=300, num_samples=800,
+                   num_chains=2, init=init.take([4, 4]), scale=np.array([0.25]), temperatures=(1.0, 0.5), thin=2)
+    assert hot["posterior"].sizes["chain"] == 2 and hot["posterior"].attrs["temperatures"] == [1.0, 0.5]
+    assert hot["posterior"].sizes["draw"] == 400 and hot["sample_stats"].sizes["draw"] == 400  # thinned by 2
+    assert 0.2 < hot["posterior"].attrs["swap_accept"][0] <= 1.0
+    sd = lambda dt, c: dt["posterior"]["mu_rho"].sel(cell=c).isel(component=0).values.std()  # noqa: E731
+    assert 0.8 < sd(hot, 1) / sd(plain, 1) < 1.25  # β = 1 replica: the same (s = 1/4) posterior
+    merged = _merge_cells(plain, hot, np.array([0, 1]))
+    np.testing.assert_array_equal(merged["posterior"]["cell"].values, [0, 1])
+    for group, var in (("posterior", "mu_rho"), ("sample_stats", "n_steps"), ("constant_data", "scale")):
+        np.testing.assert_array_equal(merged[group][var].sel(cell=1).values, hot[group][var].sel(cell=1).values)
+        np.testing.assert_array_equal(merged[group][var].sel(cell=0).values, plain[group][var].sel(cell=0).values)

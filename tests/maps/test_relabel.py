@@ -66,3 +66,60 @@ def test_inactive_slots_stay_and_nonfinite_draws_are_counted():
     assert info.n_nonfinite == 1
     np.testing.assert_array_equal(perm[0, 3, 0], [0, 1, 2])  # left as it was
     np.testing.assert_array_equal(perm[0, 0, 0], [1, 0, 2])
+
+
+# two overlapping components of one cell that differ in shape: a narrow one (σθ 0.1 rad, σρ 0.05 m/s) and a
+# broad one (σθ 1 rad, σρ 0.2 m/s), means 0.1 rad apart
+SWAP_REF_THETA, SWAP_REF_RHO = np.array([[1.0, 1.1]]), np.array([[1.2, 1.2]])
+SWAP_REF_COV = np.array([[np.diag([0.01, 0.0025]), np.diag([1.0, 0.04])]])
+
+
+def test_whole_component_cost_undoes_a_swap_of_shapes_that_means_cannot_see():
+    # the draw holds the broad component in slot 0 and the narrow one in slot 1, each mean 0.02 rad from the
+    # *other* reference component's mean
+    th, rho = np.array([[1.02, 1.08]]), np.array([[1.2, 1.2]])
+    covs = SWAP_REF_COV[:, ::-1]
+    var = np.stack([SWAP_REF_COV[..., 0, 0], SWAP_REF_COV[..., 1, 1]], -1)
+    # means only, by hand: identity 0.02²/0.01 + 0.02²/1 = 0.0404, swap 0.08²/0.01 + 0.08²/1 = 0.6464
+    means = assignment_cost(th, rho, SWAP_REF_THETA, SWAP_REF_RHO, var)
+    np.testing.assert_allclose(np.trace(means[0]), 0.0404)
+    np.testing.assert_allclose(means[0, 1, 0] + means[0, 0, 1], 0.6464)
+    perm, _ = relabel_permutation(th, rho, SWAP_REF_THETA, SWAP_REF_RHO, var, cost="means")
+    np.testing.assert_array_equal(perm, [[0, 1]])  # the old cost keeps the swapped shapes
+    # KL(N*_k ‖ N_j) by hand: identity 0.5 (0.01 + 0.0625 + 0.0004 − 2 + ln 1600) + 0.5 (100 + 16 + 0.04 − 2
+    # − ln 1600); swap 0.5 (1 + 1 + 0.64 − 2) + 0.5 (1 + 1 + 0.0064 − 2) = 0.3232
+    kl = assignment_cost(th, rho, SWAP_REF_THETA, SWAP_REF_RHO, var, covs=covs, ref_covs=SWAP_REF_COV)
+    np.testing.assert_allclose(np.trace(kl[0]), 0.5 * (0.0729 - 2 + 116.04 - 2), rtol=1e-12)
+    np.testing.assert_allclose(kl[0, 1, 0] + kl[0, 0, 1], 0.3232, rtol=1e-12)
+    perm, info = relabel_permutation(th, rho, SWAP_REF_THETA, SWAP_REF_RHO, var, covs=covs, ref_covs=SWAP_REF_COV)
+    np.testing.assert_array_equal(perm, [[1, 0]])  # the new cost puts the broad one back in slot 1
+    assert info.n_changed == 1
+    # with equal weights the weighted cost is half the KL plus a constant: the same choice
+    w = np.full((1, 2), 0.5)
+    wk = assignment_cost(th, rho, SWAP_REF_THETA, SWAP_REF_RHO, var, covs=covs, ref_covs=SWAP_REF_COV, weights=w,
+                         ref_weights=w)
+    np.testing.assert_allclose(wk, 0.5 * kl)
+
+
+def test_weights_decide_between_components_of_equal_shape_and_mean():
+    cov = np.array([[np.diag([0.04, 0.01])] * 2])
+    th, rho, var = np.array([[2.0, 2.0]]), np.array([[1.0, 1.0]]), np.full((1, 2, 2), 0.02)
+    kw = {"covs": cov, "ref_covs": cov, "ref_weights": np.array([[0.8, 0.2]])}
+    perm, _ = relabel_permutation(th, rho, th, rho, var, weights=np.array([[0.25, 0.75]]), **kw)
+    np.testing.assert_array_equal(perm, [[1, 0]])  # the 0.75 slot is the reference's 0.8 component
+    perm, _ = relabel_permutation(th, rho, th, rho, var, weights=np.array([[0.75, 0.25]]), **kw)
+    np.testing.assert_array_equal(perm, [[0, 1]])
+
+
+def test_gaussian_kl_wraps_headings_and_matches_a_monte_carlo_estimate():
+    from scipy.stats import multivariate_normal
+
+    from bayes_cliff.maps.relabel import gaussian_kl
+
+    m0, c0 = np.array([0.05, 1.0]), np.array([[0.02, 0.003], [0.003, 0.01]])
+    m1, c1 = np.array([6.2, 1.1]), np.array([[0.05, -0.004], [-0.004, 0.02]])  # 6.2 rad is −0.083 across the seam
+    x = np.random.default_rng(3).multivariate_normal(m0, c0, 200_000)
+    unwrapped = m1 - np.array([2 * np.pi, 0.0])
+    mc = (multivariate_normal(m0, c0).logpdf(x) - multivariate_normal(unwrapped, c1).logpdf(x)).mean()
+    np.testing.assert_allclose(gaussian_kl(m0, c0, m1, c1), mc, rtol=0.02)
+    np.testing.assert_allclose(gaussian_kl(m0, c0, m0, c0), 0.0, atol=1e-12)
