@@ -10,17 +10,17 @@ priors (:mod:`bayes_cliff.maps.priors`) except where the scenario fixes them:
 Every replicate is one cell, so EM (``priors.n_components`` = the scenario's K) and the posterior map
 (:func:`bayes_cliff.maps.laplace.fit_laplace` with its defaults: conjugate (μ, Σ) draws, people counted; the
 simulated rows are independent, one per person, so s = 1 and the power posterior is the plain one) run on all
-replicates at once; ``covariance="laplace"`` checks the all-Laplace draws instead. The posterior draws are
-matched to the true components (:func:`bayes_cliff.maps.relabel.relabel_permutation`); the rank of each true μθ
-(on the circle, relative to the posterior circular mean) and μρ among the ``draws`` posterior draws is uniform
-on 0..draws when the posterior is calibrated. Reported: chi-square (``bins`` equal bins) and KS p-values per
-scenario and parameter. The heading prior is uniform on the circle and the model is rotation-equivariant, so
-fixing a heading (``seam``) keeps its rank uniform; fixing a separation (``close``) is not an exact SBC design
-(the inference prior does not know it), so small p-values there say "the posterior of two close modes is not a
-normal".
+replicates at once; ``covariance="laplace"`` checks the all-Laplace draws instead, ``covariance="gibbs"`` the
+blocked Gibbs sampler (:mod:`bayes_cliff.maps.gibbs`: component and winding of every observation sampled). The
+posterior draws are matched to the true components (:func:`bayes_cliff.maps.relabel.relabel_permutation`); the rank
+of each true μθ (on the circle, relative to the posterior circular mean) and μρ among the ``draws`` posterior draws
+is uniform on 0..draws when the posterior is calibrated. Reported: chi-square (``bins`` equal bins) and KS p-values
+per scenario and parameter. The heading prior is uniform on the circle and the model is rotation-equivariant, so
+fixing a heading (``seam``) keeps its rank uniform; fixing a separation (``close``) is not an exact SBC design (the
+inference prior does not know it), so small p-values there say "the posterior of two close modes is not a normal".
 Replicates whose EM fit pruned a component are left out (counted).
 
-    python -m analysis.sbc [--replicates 200] [--draws 99] [--seed 0] [--covariance conjugate|laplace]
+    python -m analysis.sbc [--replicates 200] [--draws 99] [--seed 0] [--covariance conjugate|laplace|gibbs]
 """
 
 from __future__ import annotations
@@ -135,7 +135,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--draws", type=int, default=99)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--scenarios", nargs="*", default=list(SCENARIOS), choices=list(SCENARIOS))
-    p.add_argument("--covariance", choices=["conjugate", "laplace"], default=None,
+    p.add_argument("--covariance", choices=["conjugate", "laplace", "gibbs"], default=None,
                    help="the posterior map's (mu, Sigma) draws (default: fit_laplace's default)")
     a = p.parse_args(argv)
     table = run(a.replicates, a.draws, a.seed, scenarios=tuple(a.scenarios), covariance=a.covariance)

@@ -19,8 +19,13 @@ def add_arguments(parser) -> None:
     parser.add_argument("--resolution", type=float, metavar="M", help="grid spacing [m] (default 1.0)")
     parser.add_argument("--radius", type=float, metavar="M", help="gathering radius [m] (default: the resolution)")
     parser.add_argument("--engine", choices=("em", "svi", "laplace"),
-                        help="em: MAP point map (default); laplace: posterior map (per-cell Laplace at the MAP, "
-                        "agrees best with NUTS); svi: posterior map (mean-field SVI)")
+                        help="em: MAP point map (default); laplace: posterior map from EM's MAP (draws: "
+                        "--covariance, by default blocked Gibbs); svi: posterior map (mean-field SVI)")
+    parser.add_argument("--covariance", choices=("conjugate", "laplace", "gibbs"),
+                        help="with --engine laplace: how the posterior draws are made (default: the model's [fit] "
+                        "covariance, else gibbs): gibbs samples every observation's component and winding "
+                        "(blocked Gibbs from EM's MAP); conjugate: (mu, Sigma) at EM's responsibilities; laplace: "
+                        "all from the Laplace normal at the MAP")
     common.add_seed(parser)
     scale = parser.add_argument_group("large data (EM; docs/scaling.md)")
     scale.add_argument("--stream", action="store_true", help="read the files one at a time, memory bounded by the "
@@ -44,6 +49,16 @@ def run(args) -> int:
         if value is not None and not value > 0:
             raise SettingsError(f"--{name} must be > 0 m (got {value})")
     config = settings(args.model) if args.model else None  # validate the model file before reading data
+    model = args.model
+    if getattr(args, "covariance", None) is not None:
+        engine = args.engine or (config.fit.engine if config else "em")
+        if engine != "laplace":
+            raise SettingsError(f"--covariance is an option of the posterior map: it needs --engine laplace "
+                                f"(the engine is {engine})")
+        from bayes_cliff import config as config_mod
+
+        model = config_mod.load(args.model)
+        model["fit"] = {**model.get("fit", {}), "covariance": args.covariance}
     from bayes_cliff.maps.distributed import fit_command
 
     cmap = fit_command(args, config)
@@ -51,7 +66,7 @@ def run(args) -> int:
         tr = read(args.data, args.format)
         cmap = fit(
             tr, resolution=args.resolution, radius=args.radius, engine=args.engine, key=jax.random.key(args.seed),
-            config=args.model, progress=not getattr(args, "quiet", False),
+            config=model, progress=not getattr(args, "quiet", False),
             return_stats=out.suffix.lower() != ".csv" and (args.engine or (config.fit.engine if config else "em"))
             == "em",
         )

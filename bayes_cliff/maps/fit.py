@@ -56,6 +56,7 @@ class FitSettings:
     svi_guide: str = "normal"  #: "normal" (mean field) or "lowrank"
     select: str = "bic"  #: components per cell: "bic" (chosen by the data, maps/select.py) or "fixed" (K slots)
     max_components: int = 5  #: with select = "bic": K_max, the slots EM fits before BIC chooses 1..K_max per cell
+    covariance: str = "gibbs"  #: engine laplace: "gibbs", "conjugate" or "laplace" draws (maps/laplace.py)
 
 
 @dataclass(frozen=True)
@@ -101,6 +102,8 @@ def _check_values(s: Settings, source: str) -> None:
         problems.append(f"[fit] max_components must be >= 1 (got {f.max_components})")
     if f.select not in ("bic", "fixed"):
         problems.append(f"[fit] select must be 'bic' or 'fixed' (got {f.select!r})")
+    if f.covariance not in ("conjugate", "laplace", "gibbs"):
+        problems.append(f"[fit] covariance must be 'conjugate', 'laplace' or 'gibbs' (got {f.covariance!r})")
     try:
         s.priors.check()
     except SettingsError as err:
@@ -209,6 +212,7 @@ def fit(
     if engine == "laplace":  # per-cell full-rank Laplace posterior at the MAP (maps/laplace.py)
         from bayes_cliff.maps.laplace import fit_laplace
 
-        return fit_laplace(cells, cmap, em_priors, svi_key, num_draws=f.svi_draws, progress=progress)
+        return fit_laplace(cells, cmap, em_priors, svi_key, num_draws=f.svi_draws, covariance=f.covariance,
+                           progress=progress)
     return fit_svi(cells, init=cmap, priors=em_priors, key=svi_key, steps=f.svi_steps, num_draws=f.svi_draws,
                    guide=f.svi_guide, progress=progress)

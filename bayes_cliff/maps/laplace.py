@@ -1,4 +1,7 @@
-"""Posterior CLiFF maps by a Laplace approximation at the MAP, one full-rank Gaussian per cell.
+"""Posterior CLiFF maps from EM's MAP: a Laplace approximation (one full-rank Gaussian per cell), conjugate
+draws at EM's responsibilities, or (the default, ``covariance="gibbs"``) the blocked Gibbs sampler of
+:mod:`bayes_cliff.maps.gibbs`, which also samples each observation's component; all share the people count and
+the prior-only empty slots below.
 
 The posterior of the model of :mod:`bayes_cliff.maps.model` factorises over cells, so per cell c (restricted to
 the K_c slots the point map uses, as :func:`bayes_cliff.maps.nuts.fit_nuts` samples it) it is approximated by a
@@ -56,6 +59,11 @@ _LOG_2PI = float(np.log(2 * np.pi))
 N_COORD = 6
 #: smallest speed [m/s] a draw may have
 MIN_SPEED_DRAW = 1e-3
+#: the options of ``fit_laplace(covariance=...)`` and the default (chosen in docs/bayesian-maps.md)
+COVARIANCES = ("conjugate", "laplace", "gibbs")
+COVARIANCE = "gibbs"
+#: windings of the Hessian (Laplace) and of the Gibbs sampler's latent j (j ∈ −W..W) when ``windings=None``
+LAPLACE_WINDINGS, GIBBS_WINDINGS = 2, 1
 #: effective independent observations per person in a cell (chosen on a validation split of the ATC ``_train``
 #: people, docs/bayesian-maps.md)
 PER_PERSON = 1.0
@@ -73,6 +81,7 @@ class LaplaceInfo(NamedTuple):
     n_clipped: int
     mode_gain: float
     seconds: float
+    gibbs: object = None  #: with ``covariance="gibbs"``: the sampler's :class:`~bayes_cliff.maps.gibbs.GibbsInfo`
 
 
 # ----------------------------------------------------------------------------- parametrisation
@@ -393,9 +402,9 @@ def empty_slot_draws(w, act, n_eff, priors: Priors, key):
 
 
 def fit_laplace(cells, init: CliffMap, priors: Priors | None = None, key: jax.Array | None = None, *,
-                num_draws: int = 100, newton_steps: int = 0, min_precision: float = 1.0, windings: int = 2,
-                student_t: bool = True, per_person: float | None = PER_PERSON, covariance: str = "conjugate",
-                empty_slots: bool = True,
+                num_draws: int = 100, newton_steps: int = 0, min_precision: float = 1.0, windings: int | None = None,
+                student_t: bool = True, per_person: float | None = PER_PERSON, covariance: str = COVARIANCE,
+                empty_slots: bool = True, burn_in: int = 20, thin: int = 1, power: str = "exact",
                 row_length: int = 64, chunk: int = 256, progress: bool = True, return_info: bool = False):
     """Posterior CLiFF map (``num_draws`` draws) by a per-cell Laplace approximation at the MAP (module docstring).
 
@@ -413,14 +422,24 @@ def fit_laplace(cells, init: CliffMap, priors: Priors | None = None, key: jax.Ar
         observations (:func:`effective_counts`; needs ``cells.people``, e.g. from ``cells_of``), the likelihood
         raised to s = n_eff / n in the precision, the t widening and the covariance's degrees of freedom. None:
         every observation independent.
-    :param covariance: ``"conjugate"``: each component's (μ, Σ) drawn from its conditionally conjugate power
-        posterior (:func:`conjugate_draws`), the weights from the Laplace normal; ``"laplace"``: all from the
-        Laplace normal (μ widened by :func:`t_scale`).
+    :param covariance: ``"gibbs"`` (default, :data:`COVARIANCE`): weights, μ and Σ from the blocked Gibbs sampler
+        that also samples each observation's component and winding (:func:`bayes_cliff.maps.gibbs.gibbs_draws`,
+        started at ``init``; no Hessian: ``newton_steps``, ``min_precision``, ``student_t`` and ``chunk`` are not
+        used); ``"conjugate"``: each component's (μ, Σ) drawn from its conditionally conjugate power posterior at
+        EM's responsibilities (:func:`conjugate_draws`), the weights from the Laplace normal; ``"laplace"``: all
+        from the Laplace normal (μ widened by :func:`t_scale`).
+    :param burn_in: with ``"gibbs"``: sweeps discarded before the first kept draw [count].
+    :param thin: with ``"gibbs"``: sweeps between kept draws [count].
+    :param power: with ``"gibbs"`` and s < 1: ``"exact"`` (the power posterior NUTS samples, a Metropolis–Hastings
+        step per sweep) or ``"composite"`` (Π_i Σ_k (w_k N_k)^s; :func:`bayes_cliff.maps.gibbs.sweep`).
     :param empty_slots: also draw the slots the point map left empty, with their posterior weight and their
         prior (:func:`empty_slot_draws`): every slot is then in the mask, and the added ones are flagged in the
         map's ``prior_only`` (:class:`CliffMap`; NetCDF variable ``prior_only``). Better held-out scores and
         coverage where few people were seen, chosen on a validation split (docs/bayesian-maps.md); False: the
         fitted components only (what SBC and NUTS compare per component).
+    :param windings: 2π shifts summed on each side of θ's conditional mean: in the Hessian (None: 2) and, with
+        ``"gibbs"``, the latent windings j ∈ −W..W (None: 1; relative density error ≤ 2·exp(−4.5π²/σ²θ|ρ): 3e-5
+        at σθ|ρ = 2 rad, 1 % for a near-uniform component of 2.9 rad; W = 2 costs 1.4× the time).
     :param chunk: rows of ``row_length`` observations per compiled Hessian call (memory ∝ chunk · (6K)²).
     """
     if key is None:
@@ -437,11 +456,17 @@ def fit_laplace(cells, init: CliffMap, priors: Priors | None = None, key: jax.Ar
     u, theta_ref, active, free = to_unconstrained(point)
     packed = pack_rows(cells, int(row_length))
     rows = _Rows(packed.values, packed.mask, packed.row_cell)
-    if covariance not in ("conjugate", "laplace"):
-        raise SettingsError(f"covariance must be 'conjugate' or 'laplace' (got {covariance!r})")
+    if covariance not in COVARIANCES:
+        raise SettingsError(f"covariance must be one of {', '.join(COVARIANCES)} (got {covariance!r})")
     _, scale = effective_counts(cells, per_person)
+    if covariance == "gibbs":
+        return _fit_gibbs(cells, init, point, priors, key, scale, t0, num_draws=int(num_draws), per_person=per_person,
+                          empty_slots=empty_slots, burn_in=int(burn_in), thin=int(thin), power=power,
+                          windings=GIBBS_WINDINGS if windings is None else int(windings),
+                          row_length=int(row_length), progress=progress, return_info=return_info)
     u, gain, dec = _newton(u, theta_ref, active, free, rows, priors, steps=int(newton_steps), chunk=int(chunk),
-                           windings=int(windings), min_precision=float(min_precision), progress=progress,
+                           windings=LAPLACE_WINDINGS if windings is None else int(windings),
+                           min_precision=float(min_precision), progress=progress,
                            scale=scale)
     n_k = np.asarray(point.weights, np.float64) * np.asarray(cells.counts, np.float64)[:, None]
     k_draw, k_conj, k_empty = jax.random.split(key, 3)
@@ -469,15 +494,44 @@ def fit_laplace(cells, init: CliffMap, priors: Priors | None = None, key: jax.Ar
     covs, _ = repair_covariances(covs, act)
     info = LaplaceInfo(cells.n_cells, int(newton_steps), int(dec[2].sum()), int(dec[3].sum()), n_clip, gain,
                        time.perf_counter() - t0)
+    return _finish(point, init, w, means, covs, act, prior_only, info, int(num_draws), return_info)
+
+
+def _finish(point, init, w, means, covs, act, prior_only, info, num_draws: int, return_info: bool):
+    """The posterior CliffMap of the draws (warnings for the counts in ``info``)."""
     if info.n_point_cells:
         warnings.warn(f"Laplace: {info.n_point_cells} cell(s) have a non-finite Hessian; they keep their point "
-                      "estimate in every draw", DataWarning, stacklevel=2)
-    if n_clip:
-        warnings.warn(f"Laplace: {n_clip} draw(s) of a component speed were <= 0 and were clipped to "
-                      f"{MIN_SPEED_DRAW:g} m/s", DataWarning, stacklevel=2)
+                      "estimate in every draw", DataWarning, stacklevel=3)
+    if info.n_clipped:
+        warnings.warn(f"Laplace: {info.n_clipped} draw(s) of a component speed were <= 0 and were clipped to "
+                      f"{MIN_SPEED_DRAW:g} m/s", DataWarning, stacklevel=3)
     f32 = partial(jnp.asarray, dtype=jnp.float32)
     post = CliffMap(centres=f32(point.centres), weights=f32(w), means=f32(means), covs=f32(covs), mask=jnp.asarray(act),
                     observation_ratio=f32(point.observation_ratio), motion_ratio=f32(point.motion_ratio),
                     counts=jnp.asarray(point.counts, jnp.int32), resolution=init.resolution, radius=init.radius,
                     n_draws=int(num_draws), prior_only=prior_only)
     return (post, info) if return_info else post
+
+
+def _fit_gibbs(cells, init, point, priors, key, scale, t0, *, num_draws, per_person, empty_slots, burn_in, thin,
+               power, windings, row_length, progress, return_info):
+    """``fit_laplace(covariance="gibbs")``: the blocked Gibbs draws of the fitted components, then the prior-only
+    empty slots as for the other options."""
+    from bayes_cliff.maps.gibbs import gibbs_draws
+
+    k_draw, k_empty = jax.random.split(key)
+    w, means, covs, active, ginfo = gibbs_draws(cells, point, priors, k_draw, scale=scale, num_draws=num_draws,
+                                                burn_in=burn_in, thin=thin, windings=windings, power=power,
+                                                row_length=row_length, progress=progress)
+    act = np.broadcast_to(active, w.shape)
+    prior_only = None
+    if empty_slots and not active.all():
+        n_eff, _ = effective_counts(cells, per_person)
+        w, m_e, c_e, empty = empty_slot_draws(w, active, n_eff, priors, k_empty)
+        means = np.where(empty[None, ..., None], m_e, means)
+        covs = np.where(empty[None, ..., None, None], c_e, covs)
+        act = np.broadcast_to(active | empty, w.shape)
+        prior_only = jnp.asarray(empty)
+    covs, _ = repair_covariances(covs, act)
+    info = LaplaceInfo(cells.n_cells, 0, 0, 0, 0, 0.0, time.perf_counter() - t0, ginfo)
+    return _finish(point, init, w, means, covs, act, prior_only, info, num_draws, return_info)

@@ -18,8 +18,8 @@ from tests.maps.conftest import PRIORS
 @pytest.fixture(scope="module")
 def laplace_fit(svi_problem):
     cells, init, _, _ = svi_problem
-    return fit_laplace(cells, init, PRIORS, jax.random.key(0), num_draws=400, newton_steps=2, progress=False,
-                       return_info=True)
+    return fit_laplace(cells, init, PRIORS, jax.random.key(0), num_draws=400, newton_steps=2, covariance="conjugate",
+                       progress=False, return_info=True)
 
 
 def test_round_trip_of_the_parametrisation(svi_problem):
@@ -75,7 +75,8 @@ def test_bad_cells_give_finite_draws():
     from bayes_cliff.maps.em import fit_em
 
     em = fit_em(cells, priors, jax.random.key(0), progress=False)
-    post, info = fit_laplace(cells, em, priors, jax.random.key(1), num_draws=50, progress=False, return_info=True)
+    post, info = fit_laplace(cells, em, priors, jax.random.key(1), num_draws=50, covariance="conjugate",
+                             progress=False, return_info=True)
     for a in (post.weights, post.means, post.covs):
         assert np.isfinite(np.asarray(a)).all()
     assert np.asarray(jnp.linalg.eigvalsh(post.covs[post.mask])).min() > 0
@@ -136,7 +137,8 @@ def test_two_people_widen_like_two_observations_and_duplicates_change_nothing():
     for copies in (1, 3):
         cells = _two_people(copies)
         em = fit_em(cells, priors, jax.random.key(0), progress=False)
-        post = fit_laplace(cells, em, priors, jax.random.key(2), num_draws=6000, per_person=1.0, progress=False)
+        post = fit_laplace(cells, em, priors, jax.random.key(2), num_draws=6000, per_person=1.0,
+                           covariance="conjugate", progress=False)
         draws.append((centre_angles(np.asarray(post.means[:, 0, 0, 0]), (0,)), np.asarray(post.means[:, 0, 0, 1]),
                       np.asarray(post.covs[:, 0, 0])))
     for a, b in zip(draws[0], draws[1], strict=True):
@@ -167,7 +169,7 @@ def test_empty_slots_keep_the_prior_mass_that_few_people_leave():
                              covs=jnp.concatenate([em.covs, jnp.tile(jnp.eye(2), (1, 2, 1, 1))], 1),
                              mask=jnp.pad(em.mask, ((0, 0), (0, 2))))
     post = fit_laplace(cells, em, priors, jax.random.key(3), num_draws=4000, per_person=1.0, empty_slots=True,
-                       progress=False)
+                       covariance="conjugate", progress=False)
     assert np.asarray(post.mask).all()
     np.testing.assert_array_equal(np.asarray(post.prior_only), [[False, True, True]])  # flagged, not fitted
     assert post.n_active_components() == 1 and np.asarray(post.posterior_mean().mask).tolist() == [[True, False, False]]
@@ -197,7 +199,8 @@ def test_cells_with_every_slot_empty_or_one_observation_write_no_nan(tmp_path):
     priors = dataclasses.replace(PRIORS, n_components=3)
     em = fit_em(cells, priors, jax.random.key(0), progress=False)
     em = dataclasses.replace(em, mask=em.mask.at[2].set(False), weights=em.weights.at[2].set(0.0))
-    post = fit_laplace(cells, em, priors, jax.random.key(1), num_draws=30, empty_slots=True, progress=False)
+    post = fit_laplace(cells, em, priors, jax.random.key(1), num_draws=30, empty_slots=True, covariance="conjugate",
+                       progress=False)  # the Gibbs default on bad cells: tests/maps/test_gibbs.py
     for a in (post.weights, post.means, post.covs):
         assert np.isfinite(np.asarray(a)).all()
     assert np.asarray(post.prior_only)[2].all() and not np.asarray(post.fitted().mask)[:, 2].any()
