@@ -412,7 +412,7 @@ def gibbs_draws(cells, point: CliffMap, priors: Priors, key, *, scale=None, num_
     packed = pack_rows(cells, int(row_length))
     data = Data(jnp.asarray(packed.values), jnp.asarray(packed.mask), jnp.asarray(packed.row_cell),
                 jnp.asarray(scale, jnp.float32), jnp.asarray(active))
-    state = _start(point, active)
+    first = state = _start(point, active)
     b = max(1, int(blocks_per_call))
     n_blocks = -(-(-(-int(burn_in) // thin) + num_draws) // b) * b
     keys = jax.random.split(key, n_blocks)
@@ -429,10 +429,10 @@ def gibbs_draws(cells, point: CliffMap, priors: Priors, key, *, scale=None, num_
     n_emptied = int((active[None] & (draws.n < 0.5)).sum())
     n_changed = 0
     if relabel:
-        ref_cov = np.asarray(_start(point, active).covs, np.float64)
+        ref_cov = np.asarray(first.covs, np.float64)
         ref_var = np.stack([ref_cov[..., 0, 0], ref_cov[..., 1, 1]], -1)
         ref = np.asarray(point.means, np.float64)
-        ref_w = np.asarray(_start(point, active).weights, np.float64)
+        ref_w = np.asarray(first.weights, np.float64)
         perm, rinfo = relabel_permutation(means[..., 0], means[..., 1], ref[..., 0], ref[..., 1], ref_var, active,
                                           covs=covs, ref_covs=ref_cov, weights=w, ref_weights=ref_w)
         w, means, covs = (apply_permutation(a, perm, 2) for a in (w, means, covs))

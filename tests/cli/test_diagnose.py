@@ -53,25 +53,9 @@ def test_point_map_gives_nuts_only_diagnostics(fitted_csv, data, capsys):
     assert res["rerun_cells"] == []  # --tempering 1 with --rerun-length 1: no rerun
 
 
-def test_bad_options_are_one_line_errors(fitted_csv, data, capsys):
-    rc = cli.main(["diagnose", "--map", str(fitted_csv), "--data", str(data["train"]), "--format", "csv",
-                   "--cells", "0"])
-    assert rc == 2
-    err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and "--cells" in err[0]
-
-
-def test_bad_per_person_is_a_one_line_error(fitted_csv, data, capsys):
-    rc = cli.main(["diagnose", "--map", str(fitted_csv), "--data", str(data["train"]), "--format", "csv",
-                   "--per-person", "-1"])
-    assert rc == 2
-    err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and "--per-person" in err[0]
-
-
-@pytest.mark.parametrize("option", [("--tempering", "1,0.5,0.7"), ("--tempering", "0.5"), ("--tempering", "1,x"),
-                                    ("--rerun-length", "0")])
-def test_bad_rerun_options_are_one_line_errors(fitted_csv, data, capsys, option):
+@pytest.mark.parametrize("option", [("--cells", "0"), ("--per-person", "-1"), ("--tempering", "1,0.5,0.7"),
+                                    ("--tempering", "0.5"), ("--tempering", "1,x"), ("--rerun-length", "0")])
+def test_bad_options_are_one_line_errors(fitted_csv, data, capsys, option):
     rc = cli.main(["diagnose", "--map", str(fitted_csv), "--data", str(data["train"]), "--format", "csv", *option])
     assert rc == 2
     err = capsys.readouterr().err.strip().splitlines()
