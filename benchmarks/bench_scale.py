@@ -14,7 +14,9 @@ time and peak RSS (``getrusage``; Dask: the client process and the largest worke
 refit's shapes are compiled by the start fit, an update's first call of an hour may compile; JAX's persistent
 cache is used when ``JAX_COMPILATION_CACHE_DIR`` is set; each update is timed twice: its first call (the +13 one is the
 process's first) and once more with every program traced, in wall and CPU seconds); ``--decays 0.8 --tag X`` for
-one decay. Not a test.
+one decay, ``--seed N`` for the key of every fit and update. Each map is also scored on the *next* hour's
+``_train`` tracks before they are added (``loglik_next_train``, a validation score a robot could compute: the
+decay is chosen on it, not on the ``_test`` files). Not a test.
 """
 
 from __future__ import annotations
@@ -198,7 +200,7 @@ def cmd_update(args) -> int:
     train = {h: bc.read(atc / f"atc-1024-{h}_train.csv", "atc-1hz") for h in (9, 10, 11, 13, 14, 15, 16)}
     test = {h: bc.read(atc / f"atc-1024-{h}_test.csv", "atc-1hz") for h in (10, 12, 14, 15, 16)}
     rows = []
-    key = jax.random.key(0)
+    key = jax.random.key(args.seed)
     hist = [9, 10, 11]
     tmp = tempfile.TemporaryDirectory()
 
@@ -226,8 +228,10 @@ def cmd_update(args) -> int:
         refit = bc.fit(data, key=key, progress=False)
         t_refit, c_refit = time.perf_counter() - t0, time.process_time() - c0
         s_refit = score(refit, test[th])
+        val = score(refit, train[h + 1])["loglik_mean"] if h + 1 in train else None
         rows.append({"after": f"+{h}", "test_hour": th, "method": "refit", "decay": None,
-                     "loglik": s_refit["loglik_mean"], "n_obs": s_refit["n_obs"], "wall_s": t_refit,
+                     "loglik": s_refit["loglik_mean"], "n_obs": s_refit["n_obs"], "loglik_next_train": val,
+                     "wall_s": t_refit,
                      "cpu_s": c_refit, "load": _load()})
         for d in args.decays:
             t0, c0 = time.perf_counter(), time.process_time()
@@ -238,9 +242,11 @@ def cmd_update(args) -> int:
             update(before, train[h], decay=d, key=jax.random.fold_in(key, h), **opts)
             t_again, c_again = time.perf_counter() - t0, time.process_time() - c0
             s = score(online[d].map, test[th])
+            # validation (a robot can compute it): the next hour's _train tracks, before they are added
+            val = score(online[d].map, train[h + 1])["loglik_mean"] if h + 1 in train else None
             rows.append({"after": f"+{h}", "test_hour": th, "method": "update", "decay": d, "loglik": s["loglik_mean"],
-                         "n_obs": s["n_obs"], "wall_s": t_up, "cpu_s": c_up, "wall_again_s": t_again,
-                         "cpu_again_s": c_again, "load": _load()})
+                         "n_obs": s["n_obs"], "loglik_next_train": val, "wall_s": t_up, "cpu_s": c_up,
+                         "wall_again_s": t_again, "cpu_again_s": c_again, "load": _load()})
             print(f"+{h} -> test {th}: decay {d:g}: {s['loglik_mean']:.4f} nats/obs ({s['n_obs']} obs) in {t_up:.1f} s "
                   f"({c_up:.1f} CPU s; again {t_again:.1f} / {c_again:.1f}); refit {s_refit['loglik_mean']:.4f} in "
                   f"{t_refit:.1f} s ({c_refit:.1f} CPU s); update / refit {t_up / t_refit:.2f} wall, "
@@ -359,6 +365,7 @@ def main(argv: list[str] | None = None) -> int:
     u.add_argument("--birth-iter", type=int, help="update(..., birth_iter=) (default: update's)")
     u.add_argument("--birth-max-iter", type=int, help="update(..., birth_max_iter=) (default: update's)")
     u.add_argument("--tag", default="", help="suffix of the CSV name (scale_update{tag}.csv)")
+    u.add_argument("--seed", type=int, default=0, help="key of the fits and updates (jax.random.key(seed))")
     c = sub.add_parser("update-cli")
     c.add_argument("--repeats", type=int, default=3)
     c.add_argument("--tag", default="", help="suffix of the CSV name (scale_update_cli{tag}.csv)")

@@ -46,8 +46,9 @@ from bayes_cliff.errors import SettingsError
 from bayes_cliff.maps import cells as cells_mod
 from bayes_cliff.maps.cells import RaggedCells, pack_rows, row_buckets
 from bayes_cliff.maps.cliffmap import CliffMap
-from bayes_cliff.maps.em import EMParams, empty_fit, fit_em, sufficient_stats
+from bayes_cliff.maps.em import EMParams, empty_fit, fit_em
 from bayes_cliff.maps.mapstats import MapStats, OnlineMap
+from bayes_cliff.maps.select import _stats_bucket, fit_selected
 
 #: grid indices are stored as (i + OFFSET) << 31 | (j + OFFSET) in one int64 key
 _OFFSET = 2**30
@@ -231,12 +232,6 @@ def block_cells(values, cell, keys, moving, samples, obs_ratio, grid) -> RaggedC
     )
 
 
-@partial(jax.jit, static_argnames=("n_cells", "windings"))
-def _stats_rows(values, mask, row_cell, params: EMParams, n_cells: int, windings: int):
-    st = sufficient_stats(values, mask, row_cell, params, n_cells, windings)
-    return st.n, st.s1, st.s2
-
-
 def _next_pow2(n: int) -> int:
     return 1 << max(0, int(n - 1).bit_length())
 
@@ -248,26 +243,28 @@ def _pad_rows(a, n):
 def cell_stats(cells: RaggedCells, cmap: CliffMap, *, windings: int = 1, row_length: int = 64,
                bucket_rows: int = 512) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """E-step statistics (n, s1, s2) of each cell's observations under the map's mixture at the same position
-    (float64 sums of float32 E-steps over fixed-shape buckets of rows; memory ∝ a bucket)."""
+    (float64 sums of float32 E-steps over fixed-shape buckets of ``bucket_rows`` rows, a cell's rows possibly
+    spread over several; memory ∝ a bucket). Each bucket passes only its own cells' mixtures, padded to
+    ``bucket_rows`` cells: the one compiled program of :func:`~.select.cell_stats` (the BIC choice's E-step), so a
+    process that has fitted a map has it already."""
     c, k = cmap.n_locations, cmap.n_components
-    cp = _next_pow2(max(c, 1))
-    pad = lambda a, fill=0: np.concatenate([np.asarray(a), np.full((cp - c,) + a.shape[1:], fill, a.dtype)])  # noqa: E731
-    covs = pad(np.asarray(cmap.covs, np.float32))
-    covs[c:] = np.eye(2, dtype=np.float32)
-    params = EMParams(to_device(pad(np.asarray(cmap.weights, np.float32))),
-                      to_device(pad(np.asarray(cmap.means, np.float32))), to_device(covs),
-                      to_device(pad(np.asarray(cmap.mask, bool), False)))
-    n, s1, s2 = np.zeros((cp, k)), np.zeros((cp, k, 2)), np.zeros((cp, k, 2, 2))
+    par = [np.asarray(cmap.weights, np.float32), np.asarray(cmap.means, np.float32),
+           np.asarray(cmap.covs, np.float32), np.asarray(cmap.mask, bool)]
+    dummy = [np.full((bucket_rows, k), 1.0 / k, np.float32), np.zeros((bucket_rows, k, 2), np.float32),
+             np.broadcast_to(np.eye(2, dtype=np.float32), (bucket_rows, k, 2, 2)), np.ones((bucket_rows, k), bool)]
+    n, s1, s2 = np.zeros((c, k)), np.zeros((c, k, 2)), np.zeros((c, k, 2, 2))
     packed = pack_rows(cells, row_length)
+    padr = partial(_pad_rows, n=bucket_rows)
     for lo in range(0, len(packed.row_cell), bucket_rows):
         sl = slice(lo, lo + bucket_rows)
-        padr = partial(_pad_rows, n=bucket_rows)
-        out = _stats_rows(padr(packed.values[sl]), padr(packed.mask[sl]), padr(packed.row_cell[sl]), params,
-                          n_cells=cp, windings=int(windings))
-        n += np.asarray(out[0], np.float64)
-        s1 += np.asarray(out[1], np.float64)
-        s2 += np.asarray(out[2], np.float64)
-    return n[:c], s1[:c], s2[:c]
+        here, local = np.unique(packed.row_cell[sl], return_inverse=True)  # the bucket's cells, numbered 0..
+        params = EMParams(*(np.concatenate([a[here], d[len(here):]]) for a, d in zip(par, dummy, strict=True)))
+        out = _stats_bucket(padr(packed.values[sl]), padr(packed.mask[sl]), padr(local.astype(np.int32)), params,
+                            n_cells=bucket_rows, windings=int(windings))
+        n[here] += np.asarray(out.n, np.float64)[: len(here)]
+        s1[here] += np.asarray(out.s1, np.float64)[: len(here)]
+        s2[here] += np.asarray(out.s2, np.float64)[: len(here)]
+    return n, s1, s2
 
 
 def match_locations(cmap: CliffMap, centres: np.ndarray) -> np.ndarray:
@@ -302,8 +299,6 @@ def fit_cells(cells: RaggedCells, samples: np.ndarray, priors, fit_settings, key
     f = fit_settings
     em_fit = fit_em
     if getattr(f, "select", "fixed") == "bic":  # as bc.fit: K_max slots, then BIC per cell (maps/select.py)
-        from bayes_cliff.maps.select import fit_selected
-
         em_fit = partial(fit_selected, first_windings=first_windings)
         priors = dataclasses.replace(priors, n_components=int(f.max_components))
     cmap = em_fit(cells, priors, key, max_iter=f.max_iter, tol=f.tol, windings=f.windings, row_length=f.row_length,

@@ -13,8 +13,10 @@ seen, centred on its means) and a new batch of trajectories:
   log-likelihood + log prior, never decreases; cells stop as in :func:`~.em.fit_em` (relative change ``tol``),
   each on its own: after every round of iterations only the cells still changing go on, as a smaller group
   (:func:`update_visited`);
-* **new cells** (at least ``min_count`` moving samples in the batch, not in the map) are fitted from scratch by
-  :func:`~.em.fit_em` (k-means++ seeded by ``key``);
+* **new cells** (at least ``min_count`` moving samples in the batch, not in the map) are born whole: the births
+  fit below gives them their components and stepwise EM (with no old statistics) refines them, in the same
+  buckets as the visited cells (``births=False``: fitted from scratch by the ``[fit]`` EM, k-means++ seeded by
+  ``key``);
 * **untouched cells** keep their mixtures (their statistics decay with the rest).
 
 **Births** (``births=True``, the default): the BIC choice of :mod:`~.select` leaves cells seen little with one
@@ -54,6 +56,7 @@ from bayes_cliff.maps.stream import (
     encode,
     fit_cells,
     gather_members,
+    match_locations,
 )
 
 #: default forgetting factor per update (chosen on the ATC hours, ``benchmarks/bench_scale.py --update``)
@@ -73,9 +76,10 @@ BIRTH_INIT_SIZE: int | None = 128
 BIRTH_LLOYD: int | None = 3
 BIRTH_FIRST_CAP: int = 0
 BIRTH_FIRST_WINDINGS: int | None = None
-#: the BIC first pass's windings for cells new to the map (None: the ``[fit]`` windings, as above)
+#: with ``births=False``, the from-scratch fit of cells new to the map: its BIC first pass's windings (None: the
+#: ``[fit]`` windings, as above) and its smallest row bucket (None: the fit's full bucket, whose programs a fit
+#: has compiled)
 FRESH_FIRST_WINDINGS: int | None = None
-#: the new cells' smallest row bucket (None: the fit's full bucket, whose programs the births fit has compiled)
 FRESH_BUCKET_ROWS: int | None = None
 _LOG_2PI = float(np.log(2 * np.pi))
 
@@ -110,41 +114,46 @@ def _stepwise(values, mask, row_cell, params0: EMParams, ref_means, n0, s1_0, s2
     objective ``obj0``, −inf at the start; ``iter0`` iterations done so far, per cell). Returns (params,
     iterations per cell, converged, objective per cell, the final log-likelihood part of the objective per cell:
     new log-likelihood + old part, no prior; the new rows' log-likelihood alone; and their E-step (n, s1, s2)
-    under the final params). ``max_iter`` = 0: only that E-step, under ``params0``."""
+    under the final params). ``max_iter`` = 0: only that E-step, under ``params0``.
+
+    One E-step per pass of the loop, the M-step after it; a last pass once ``max_iter`` is reached only takes the
+    E-step under the final params (no step, nothing counted), so the program holds one E-step, not two."""
     c = params0.weights.shape[0]
     n_eff = jnp.maximum(count, 1.0)
 
-    def objective(params):
-        st = sufficient_stats(values, mask, row_cell, params, c, windings)
-        s1o, s2o = recentre(n0, s1_0, s2_0, ref_means, params.means)
-        obj = st.loglik + old_part(n0, s2o, params) + log_prior(params, prior)
-        total = SuffStats(n=n0 + st.n, s1=s1o + st.s1, s2=s2o + st.s2, loglik=st.loglik, count=count)
-        return obj, total
-
     def cond(s):
-        return (s[0] < max_iter) & ~jnp.all(s[3])
+        return (s[0] <= max_iter) & ~jnp.all(s[3])
 
     def body(s):
-        it, params, obj, conv, n_iter = s
-        new_obj, total = objective(params)
+        it, params, obj, conv, n_iter, _ = s
+        st = sufficient_stats(values, mask, row_cell, params, c, windings)
+        s1o, s2o = recentre(n0, s1_0, s2_0, ref_means, params.means)
+        old = old_part(n0, s2o, params)
+        new_obj = st.loglik + old + log_prior(params, prior)
+        total = SuffStats(n=n0 + st.n, s1=s1o + st.s1, s2=s2o + st.s2, loglik=st.loglik, count=count)
+        last = it >= max_iter  # the E-step of the final params only
         done = (n_iter > 0) & (jnp.abs(new_obj - obj) <= tol * jnp.maximum(jnp.abs(new_obj), n_eff))
-        conv = conv | done
+        conv = conv | (done & ~last)
         stepped = m_step(total, params, prior)
-        keep = conv[:, None]
+        keep = (conv | last)[:, None]
         params = EMParams(
             weights=jnp.where(keep, params.weights, stepped.weights),
             means=jnp.where(keep[..., None], params.means, stepped.means),
             covs=jnp.where(keep[..., None, None], params.covs, stepped.covs),
             alive=jnp.where(keep, params.alive, stepped.alive),
         )
-        return it + 1, params, jnp.where(conv, obj, new_obj), conv, n_iter + (~conv).astype(jnp.int32)
+        out = (st.loglik + old, st.loglik, st.n, st.s1, st.s2)
+        return (it + 1, params, jnp.where(keep[:, 0], obj, new_obj), conv, n_iter + (~keep[:, 0]).astype(jnp.int32),
+                out)
 
-    init = (jnp.max(iter0), params0, obj0, count <= 0, iter0)  # iterations so far (the same for every cell not done)
+    k = params0.weights.shape[1]
+    z = jnp.zeros(c, jnp.float32)
+    none = (z, z, jnp.zeros((c, k), jnp.float32), jnp.zeros((c, k, 2), jnp.float32),
+            jnp.zeros((c, k, 2, 2), jnp.float32))  # cells without new rows: nothing to add
+    init = (jnp.max(iter0), params0, obj0, count <= 0, iter0, none)  # iterations so far (the same for every cell)
     out = lax.while_loop(cond, body, init)
-    final = out[1]
-    st = sufficient_stats(values, mask, row_cell, final, c, windings)
-    s2o = recentre(n0, s1_0, s2_0, ref_means, final.means)[1]
-    return final, out[4], out[3], out[2], st.loglik + old_part(n0, s2o, final), st.loglik, (st.n, st.s1, st.s2)
+    ll, ll_new, n, s1, s2 = out[5]
+    return out[1], out[4], out[3], out[2], ll, ll_new, (n, s1, s2)
 
 
 def _pad(a, n, fill=0):
@@ -371,8 +380,8 @@ def surprise(ll_total, ll_new, n_old, n_new) -> np.ndarray:
 
 def update_with_births(cells: RaggedCells, cmap: CliffMap, stats: MapStats, priors, fit_settings, key, *,
                        max_iter: int, tol: float, k_max: int, birth_iter: int = 10, birth_max_iter: int = 20,
-                       frozen=None, birth_gain: float | None = None,
-                       birth_surprise: float | None = None) -> tuple[CliffMap, MapStats]:
+                       frozen=None, birth_gain: float | None = None, birth_surprise: float | None = None,
+                       fresh=None) -> tuple[CliffMap, MapStats]:
     """:func:`update_visited` from the map's mixtures and, in the cells with a free slot, again from the cell's
     mixture plus components born from a short fit of the new samples alone (:func:`fit_births`, the ``[fit]``
     selection, ``birth_iter`` iterations; :func:`birth_start`); per cell the result with the smaller BIC
@@ -381,36 +390,49 @@ def update_with_births(cells: RaggedCells, cmap: CliffMap, stats: MapStats, prio
     ``frozen`` cells (bool (C,)) run no EM and no births (:func:`update_visited`). ``birth_gain`` (nats, None:
     off): the birth run only in the cells that pass :func:`birth_screen`. ``birth_surprise`` (nats per sample,
     None: off): the births fit only in the cells whose :func:`surprise` (after the kept run) exceeds it.
+    ``fresh`` (bool (C,)): cells new to the map (no live component, zero statistics): every component is born,
+    they skip the kept run and the screens and always keep the born result, so they share the births' buckets.
+    A cell whose births fit is not finite keeps the kept result (a fresh one: no component; dropped by the caller).
     (Trying births only where the new samples' own fit has more components than the cell was faster but missed
     the 0.02 nats/obs target at two of four ATC hours.)"""
     if cmap.n_components < k_max:
         cmap, stats = _pad_components(cmap, stats, k_max)
-    frozen = np.zeros(cells.n_cells, bool) if frozen is None else np.asarray(frozen, bool)
-    kept, kept_st, _, ll_kept, lln_kept = update_visited(cells, cmap, stats, priors, fit_settings, max_iter=max_iter,
-                                                         tol=tol, frozen=frozen)
+    c = cells.n_cells
+    frozen = np.zeros(c, bool) if frozen is None else np.asarray(frozen, bool)
+    fresh = np.zeros(c, bool) if fresh is None else np.asarray(fresh, bool)
+    seen = np.flatnonzero(~fresh)
+    kept, kept_st, ll_kept, lln_kept = cmap, stats, np.zeros(c), np.zeros(c)
+    if len(seen):
+        run = update_visited(cells.take(seen), cmap.take(seen), stats.take(seen), priors, fit_settings,
+                             max_iter=max_iter, tol=tol, frozen=frozen[seen])
+        kept, kept_st = _put(cmap, seen, run[0]), _put_stats(stats, seen, run[1])
+        ll_kept[seen], lln_kept[seen] = run[3], run[4]
     live = np.asarray(cmap.mask).sum(1)
     free = (live < cmap.n_components) & ~frozen  # (a full cell's birth start is its own mixture)
     if birth_surprise is not None:
         free &= surprise(ll_kept, lln_kept, stats.count, cells.counts) > birth_surprise
-    cand = np.flatnonzero(free)
+    cand = np.flatnonzero(free | fresh)
     if len(cand) == 0:
         return kept, kept_st
     sub = cells.take(cand)
-    fresh = fit_births(sub, priors, fit_settings, key, iters=birth_iter)
-    if birth_gain is not None:
-        n_born = np.minimum(cmap.n_components - live[cand], np.asarray(fresh.mask).sum(1))
-        ok = birth_screen(new_loglik(sub, fresh, priors, fit_settings), lln_kept[cand], n_born,
-                          stats.count[cand] + sub.counts, birth_gain)
-        cand, sub, fresh = cand[ok], sub.take(np.flatnonzero(ok)), fresh.take(np.flatnonzero(ok))
-        if len(cand) == 0:
-            return kept, kept_st
-    start, start_st = birth_start(cmap.take(cand), stats.take(cand), fresh, sub.counts)
+    born_fit = fit_births(sub, priors, fit_settings, key, iters=birth_iter)
+    ok = np.zeros(len(cand), bool)
+    ok[match_locations(born_fit, sub.centres)] = True  # cells whose births fit is finite
+    cand, sub = cand[ok], sub.take(np.flatnonzero(ok))
+    if birth_gain is not None and len(cand):
+        n_born = np.minimum(cmap.n_components - live[cand], np.asarray(born_fit.mask).sum(1))
+        ok = fresh[cand] | birth_screen(new_loglik(sub, born_fit, priors, fit_settings), lln_kept[cand], n_born,
+                                        stats.count[cand] + sub.counts, birth_gain)
+        cand, sub, born_fit = cand[ok], sub.take(np.flatnonzero(ok)), born_fit.take(np.flatnonzero(ok))
+    if len(cand) == 0:
+        return kept, kept_st
+    start, start_st = birth_start(cmap.take(cand), stats.take(cand), born_fit, sub.counts)
     born, born_st, _, ll_born, _ = update_visited(sub, start, start_st, priors, fit_settings,
                                                   max_iter=min(max_iter, birth_max_iter), tol=tol)
     count = stats.count[cand] + sub.counts
-    win = cand[bic(ll_born, born, count) < bic(ll_kept[cand], kept.take(cand), count)]
-    at = np.searchsorted(cand, win)
-    return _put(kept, win, born.take(at)), _put_stats(kept_st, win, born_st.take(at))
+    won = fresh[cand] | (bic(ll_born, born, count) < bic(ll_kept[cand], kept.take(cand), count))
+    return _put(kept, cand[won], born.take(np.flatnonzero(won))), _put_stats(kept_st, cand[won],
+                                                                              born_st.take(np.flatnonzero(won)))
 
 
 # ------------------------------------------------------------------------------------------------ the update
@@ -525,36 +547,107 @@ def update(online: OnlineMap, trajectories, *, decay: float = DEFAULT_DECAY, key
     np.add.at(stats.count, pos[in_map], members.moving[in_map])
     np.add.at(stats.samples, pos[in_map], members.samples[in_map])
     visit = np.unique(pos[in_map & (members.moving > 0)])
-    parts = [(keys, cmap, stats)]
-    if len(visit):
-        cells = _batch_cells(members, keys[visit], grid)
-        old = stats.take(visit)._replace(count=stats.count[visit] - cells.counts)
-        frozen = None if skip_share is None else cells.counts < skip_share * old.count
-        if births:
-            k_max = int(fset.max_components) if getattr(fset, "select", "fixed") == "bic" else priors.n_components
-            new_map, new_stats = update_with_births(cells, cmap.take(visit), old, priors, fset,
-                                                    jax.random.fold_in(key, 1), max_iter=max_iter, tol=tol,
-                                                    k_max=max(k_max, cmap.n_components), birth_iter=birth_iter,
-                                                    birth_max_iter=birth_max_iter, frozen=frozen,
-                                                    birth_gain=birth_gain, birth_surprise=birth_surprise)
-        else:
-            new_map, new_stats = update_visited(cells, cmap.take(visit), old, priors, fset, max_iter=max_iter,
-                                                tol=tol, frozen=frozen)[:2]
-        if new_map.n_components > cmap.n_components:
-            cmap, stats = _pad_components(cmap, stats, new_map.n_components)
-        parts[0] = (keys, _put(cmap, visit, new_map), _put_stats(stats, visit, new_stats))
     fresh = ~in_map & (members.moving >= grid.min_count)
-    if fresh.any():
-        fkeys = members.cell_keys[fresh]
-        cells = _batch_cells(members, fkeys, grid)
-        cells = cells._replace(motion_ratio=(members.moving[fresh] / members.samples[fresh]).astype(np.float32))
-        fitted = fit_cells(cells, members.samples[fresh], priors, fset, key, progress=progress,
-                           origin=(grid.origin_x, grid.origin_y), first_windings=FRESH_FIRST_WINDINGS,
-                           min_bucket_rows=FRESH_BUCKET_ROWS or max(1, int(fset.bucket_slots) // int(fset.row_length)))
-        parts.append((map_keys(fitted.map, grid), fitted.map, fitted.stats))
+    parts = [(keys, cmap, stats)]
+    if births and (len(visit) or fresh.any()):
+        parts = _update_with_fresh(members, keys, visit, fresh, cmap, stats, priors, fset, grid, key,
+                                   max_iter=max_iter, tol=tol, birth_iter=birth_iter, birth_max_iter=birth_max_iter,
+                                   skip_share=skip_share, birth_gain=birth_gain, birth_surprise=birth_surprise)
+    elif len(visit) or fresh.any():
+        parts = _update_plain(members, keys, visit, fresh, cmap, stats, priors, fset, grid, key, max_iter=max_iter,
+                              tol=tol, skip_share=skip_share, progress=progress)
     k = max(p[1].n_components for p in parts)
     parts = [(keys_, *_pad_components(m, st, k)) for keys_, m, st in parts]
     return _assemble(parts, online.stats.updates + 1)
+
+
+def _old_stats(stats: MapStats, visit, cells: RaggedCells) -> MapStats:
+    """The visited cells' statistics before this batch (``stats`` counts already include it)."""
+    return stats.take(visit)._replace(count=stats.count[visit] - cells.counts)
+
+
+def _fresh_cells(members, fresh, grid) -> RaggedCells:
+    """The batch's cells new to the map (``fresh``: bool over ``members.cell_keys``), their motion ratios."""
+    cells = _batch_cells(members, members.cell_keys[fresh], grid)
+    return cells._replace(motion_ratio=(members.moving[fresh] / members.samples[fresh]).astype(np.float32))
+
+
+def _update_plain(members, keys, visit, fresh, cmap, stats, priors, fset, grid, key, *, max_iter, tol,
+                  skip_share, progress):
+    """Without births: stepwise EM of the visited cells; cells new to the map fitted from scratch (the ``[fit]``
+    EM, :func:`~.stream.fit_cells`)."""
+    parts = [(keys, cmap, stats)]
+    if len(visit):
+        cells = _batch_cells(members, keys[visit], grid)
+        old = _old_stats(stats, visit, cells)
+        frozen = None if skip_share is None else cells.counts < skip_share * old.count
+        new_map, new_stats = update_visited(cells, cmap.take(visit), old, priors, fset, max_iter=max_iter, tol=tol,
+                                            frozen=frozen)[:2]
+        parts[0] = (keys, _put(cmap, visit, new_map), _put_stats(stats, visit, new_stats))
+    if fresh.any():
+        fitted = fit_cells(_fresh_cells(members, fresh, grid), members.samples[fresh], priors, fset, key,
+                           progress=progress, origin=(grid.origin_x, grid.origin_y),
+                           first_windings=FRESH_FIRST_WINDINGS,
+                           min_bucket_rows=FRESH_BUCKET_ROWS or max(1, int(fset.bucket_slots) // int(fset.row_length)))
+        parts.append((map_keys(fitted.map, grid), fitted.map, fitted.stats))
+    return parts
+
+
+def _empty_cells_map(cells: RaggedCells, k: int) -> CliffMap:
+    """Cells with no live component (``k`` dead slots), their centres, ratios and counts from ``cells``."""
+    c = cells.n_cells
+    return CliffMap(centres=f32(cells.centres), weights=f32(np.zeros((c, k))), means=f32(np.zeros((c, k, 2))),
+                    covs=f32(np.broadcast_to(np.eye(2), (c, k, 2, 2))), mask=to_device(np.zeros((c, k), bool)),
+                    observation_ratio=f32(cells.observation_ratio), motion_ratio=f32(cells.motion_ratio),
+                    counts=to_device(cells.counts, np.int32), resolution=float(cells.resolution),
+                    radius=float(cells.radius))
+
+
+def _update_with_fresh(members, keys, visit, fresh, cmap, stats, priors, fset, grid, key, *, max_iter, tol,
+                       birth_iter, birth_max_iter, skip_share, birth_gain, birth_surprise):
+    """:func:`update_with_births` on the visited cells and the cells new to the map together (the new ones as
+    cells whose every component is born: the same short fit and stepwise EM, in the same buckets)."""
+    k_max = int(fset.max_components) if getattr(fset, "select", "fixed") == "bic" else priors.n_components
+    k_max = max(k_max, cmap.n_components)
+    fkeys = members.cell_keys[fresh]
+    moving, samples = (np.asarray(a[fresh], np.float64) for a in (members.moving, members.samples))
+    nv, blocks = len(visit), []
+    if nv:
+        vcells = _batch_cells(members, keys[visit], grid)
+        blocks.append((vcells, OnlineMap(*_pad_components(cmap.take(visit), _old_stats(stats, visit, vcells), k_max))))
+    if len(fkeys):
+        fcells = _fresh_cells(members, fresh, grid)
+        z = lambda *shape: np.zeros((len(fkeys), k_max, *shape))  # noqa: E731
+        fstats = MapStats(n=z(), s1=z(2), s2=z(2, 2), count=np.zeros(len(fkeys)), samples=samples,
+                          origin=stats.origin)
+        blocks.append((fcells, OnlineMap(_empty_cells_map(fcells, k_max), fstats)))
+    cells = blocks[0][0] if len(blocks) == 1 else _concat_cells(blocks[0][0], blocks[1][0])
+    both = concat_online([b[1] for b in blocks])
+    frozen = None if skip_share is None or not nv else np.r_[
+        blocks[0][0].counts < skip_share * blocks[0][1].stats.count, np.zeros(len(fkeys), bool)]
+    new_map, new_stats = update_with_births(cells, both.map, both.stats, priors, fset, jax.random.fold_in(key, 1),
+                                            max_iter=max_iter, tol=tol, k_max=k_max, birth_iter=birth_iter,
+                                            birth_max_iter=birth_max_iter, frozen=frozen, birth_gain=birth_gain,
+                                            birth_surprise=birth_surprise, fresh=np.arange(cells.n_cells) >= nv)
+    if new_map.n_components > cmap.n_components:
+        cmap, stats = _pad_components(cmap, stats, new_map.n_components)
+    rows = np.arange(nv)
+    parts = [(keys, _put(cmap, visit, new_map.take(rows)), _put_stats(stats, visit, new_stats.take(rows)))]
+    got = nv + np.flatnonzero(np.asarray(new_map.mask)[nv:].any(1))  # fresh cells with a finite fit
+    if len(got):
+        fmap, fst = new_map.take(got), new_stats.take(got)
+        fst = fst._replace(count=moving[got - nv], samples=samples[got - nv])
+        parts.append((fkeys[got - nv], fmap, fst))
+    return parts
+
+
+def _concat_cells(a: RaggedCells, b: RaggedCells) -> RaggedCells:
+    """The cells of ``a`` followed by those of ``b`` (same grid)."""
+    return a._replace(centres=np.concatenate([a.centres, b.centres]), values=np.concatenate([a.values, b.values]),
+                      offsets=np.r_[a.offsets[:-1], a.offsets[-1] + b.offsets].astype(np.int64),
+                      counts=np.concatenate([a.counts, b.counts]),
+                      observation_ratio=np.concatenate([a.observation_ratio, b.observation_ratio]),
+                      motion_ratio=np.concatenate([a.motion_ratio, b.motion_ratio]))
 
 
 def _pad_components(cmap: CliffMap, stats: MapStats, k: int) -> tuple[CliffMap, MapStats]:

@@ -148,6 +148,34 @@ def test_a_visited_cell_gains_the_component_of_a_new_flow():
     np.testing.assert_allclose(np.sort(w), [0.25, 0.75], atol=0.05)  # 200 of 800 samples in the new flow
 
 
+def test_new_cells_are_born_whole_with_their_flows_and_statistics():
+    """A batch far from the map (cells new to it) with two flows (east 300, west 100 samples): the born cell has
+    both components at their headings and weights, its statistics are its data's E-step (responsibilities sum to
+    the count), and the from-scratch fit (``births=False``) finds the same mixture."""
+    rng = np.random.default_rng(1)
+    start = bc.fit(_flow(rng, 300, 0.0), key=jax.random.key(0), return_stats=True, progress=False, resolution=1.0)
+    a, b = _flow(rng, 300, 0.0), _flow(rng, 100, np.pi)
+    batch = {k: np.concatenate([a[k], b[k]]) for k in a}
+    batch["x"] = batch["x"] + 5.0  # 5 m east: no location of the map gathers it
+    kw = dict(decay=1.0, key=jax.random.key(1))
+    got = {births: update(start, batch, births=births, **kw) for births in (True, False)}
+    for up in got.values():
+        new = np.flatnonzero(np.asarray(up.map.centres)[:, 0] > 3.0)
+        assert len(new) >= 1 and up.map.n_locations == start.map.n_locations + len(new)
+        c = new[np.argmax(np.asarray(up.map.counts)[new])]
+        live = np.asarray(up.map.mask)[c]
+        assert live.sum() == 2
+        theta = np.asarray(up.map.means)[c, live, 0]
+        w = np.asarray(up.map.weights)[c, live]
+        off = np.abs(np.angle(np.exp(1j * (theta - np.where(w > 0.5, 0.0, np.pi)))))
+        assert off.max() < 0.05
+        np.testing.assert_allclose(np.sort(w), [0.25, 0.75], atol=0.03)
+        np.testing.assert_allclose(up.stats.n[c].sum(), up.stats.count[c], rtol=1e-4)
+        assert up.stats.count[c] == np.asarray(up.map.counts)[c]
+    a_, b_ = (np.asarray(got[x].map.means)[np.asarray(got[x].map.mask)] for x in (True, False))
+    np.testing.assert_allclose(np.sort(a_[:, 0]), np.sort(b_[:, 0]), atol=0.01)
+
+
 def test_per_group_stopping_equals_one_long_run(online, halves):
     """Rounds of 3 iterations on ever smaller groups of still-moving cells give each cell the iterations, mixture
     and statistics of one run of ``max_iter`` over all cells (a cell's stepwise EM depends only on its own rows)."""
