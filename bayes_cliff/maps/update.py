@@ -294,10 +294,12 @@ def sort_components(cmap: CliffMap) -> tuple[CliffMap, np.ndarray]:
 # ------------------------------------------------------------------------------------------------ births
 def birth_start(cmap: CliffMap, stats: MapStats, fresh: CliffMap, n_new) -> tuple[CliffMap, MapStats]:
     """A start with components born in visited cells: each cell's live components (sorted by weight, their
-    statistics with them) followed, in its dead slots, by the heaviest components of ``fresh`` (the same cells
-    fitted on the new samples alone); weights by effective counts, old N·w_k and new n_new·w_j. Slots as ``cmap``."""
+    statistics with them) followed, in its dead slots, by the components of ``fresh`` (the same cells fitted on
+    the new samples alone) that are farthest from the old ones (:func:`_by_novelty`; the heaviest first was 0.002
+    nats/obs worse on the next hours' tracks: docs/scaling.md); weights by effective counts, old N·w_k and new
+    n_new·w_j. Slots as ``cmap``."""
     old, perm = sort_components(cmap)
-    new, _ = sort_components(fresh)
+    new = _by_novelty(old, sort_components(fresh)[0])
     k, k2 = old.n_components, new.n_components
     live = np.asarray(old.mask).sum(1)
     slot = np.arange(k)[None, :] - live[:, None]  # the fresh component that fills slot s of a cell
@@ -320,6 +322,25 @@ def birth_start(cmap: CliffMap, stats: MapStats, fresh: CliffMap, n_new) -> tupl
                                 covs=f32(pick(old.covs, new.covs)), mask=to_device(mask))
     take = lambda a: np.take_along_axis(a, perm.reshape(perm.shape + (1,) * (a.ndim - 2)), 1)  # noqa: E731
     return start, stats._replace(n=take(stats.n), s1=take(stats.s1), s2=take(stats.s2))
+
+
+def _by_novelty(old: CliffMap, new: CliffMap) -> CliffMap:
+    """``new``'s live components per cell ordered by how far they are from the cell's old ones: w_j · min_k d²_jk,
+    d² the Mahalanobis distance of the means (θ wrapped) under Σ_j + Σ_k (a cell without old components: by
+    weight); dead slots last."""
+    mo, mn = np.asarray(old.means, np.float64), np.asarray(new.means, np.float64)
+    d = mn[:, :, None, :] - mo[:, None, :, :]
+    d[..., 0] = wrap_pi(d[..., 0])
+    cov = np.asarray(new.covs, np.float64)[:, :, None] + np.asarray(old.covs, np.float64)[:, None, :]
+    d2 = np.einsum("cjki,cjkil,cjkl->cjk", d, np.linalg.inv(cov), d)
+    d2 = np.where(np.asarray(old.mask)[:, None, :], d2, np.inf).min(2)
+    w = np.asarray(new.weights, np.float64)
+    score = np.where(np.isfinite(d2), w * d2, 1e30 + w)
+    score = np.where(np.asarray(new.mask), score, -1.0)
+    order = np.argsort(-score, axis=1, kind="stable")
+    take = lambda a: np.take_along_axis(np.asarray(a), order.reshape(order.shape + (1,) * (np.asarray(a).ndim - 2)), 1)  # noqa: E731
+    return dataclasses.replace(new, weights=f32(take(new.weights)), means=f32(take(new.means)),
+                               covs=f32(take(new.covs)), mask=to_device(take(new.mask)))
 
 
 def bic(loglik, cmap: CliffMap, count) -> np.ndarray:

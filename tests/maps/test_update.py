@@ -176,6 +176,31 @@ def test_new_cells_are_born_whole_with_their_flows_and_statistics():
     np.testing.assert_allclose(np.sort(a_[:, 0]), np.sort(b_[:, 0]), atol=0.01)
 
 
+def test_births_fill_free_slots_with_the_novel_component_first():
+    """One free slot, an old component at θ = 0; the new samples' fit has a heavy component at 0.05 rad (w 0.7) and a
+    light one at π (w 0.3): the π one is born (w · min Mahalanobis d² ranks it first), weights by effective counts."""
+    from bayes_cliff.maps.cliffmap import CliffMap
+    from bayes_cliff.maps.mapstats import MapStats
+    from bayes_cliff.maps.update import birth_start
+
+    eye = 0.01 * np.eye(2)
+
+    def cmap(w, mu, mask):
+        return CliffMap(centres=jnp.zeros((1, 2)), weights=jnp.asarray([w], jnp.float32),
+                        means=jnp.asarray([mu], jnp.float32), covs=jnp.asarray([[eye, eye]], jnp.float32),
+                        mask=jnp.asarray([mask]), observation_ratio=jnp.ones(1), motion_ratio=jnp.ones(1),
+                        counts=jnp.asarray([100], jnp.int32))
+
+    old = cmap([1.0, 0.0], [[0.0, 1.0], [0.0, 0.0]], [True, False])
+    fresh = cmap([0.7, 0.3], [[0.05, 1.0], [np.pi, 1.0]], [True, True])
+    stats = MapStats(n=np.array([[100.0, 0.0]]), s1=np.zeros((1, 2, 2)), s2=np.zeros((1, 2, 2, 2)),
+                     count=np.array([100.0]), samples=np.array([100.0]))
+    start, _ = birth_start(old, stats, fresh, np.array([50.0]))
+    np.testing.assert_allclose(np.asarray(start.means)[0, 1], [np.pi, 1.0], atol=1e-6)
+    np.testing.assert_allclose(np.asarray(start.weights)[0], [100 / 115, 15 / 115], rtol=1e-5)  # 100·1, 50·0.3
+    assert np.asarray(start.mask)[0].all()
+
+
 def test_per_group_stopping_equals_one_long_run(online, halves):
     """Rounds of 3 iterations on ever smaller groups of still-moving cells give each cell the iterations, mixture
     and statistics of one run of ``max_iter`` over all cells (a cell's stepwise EM depends only on its own rows)."""
