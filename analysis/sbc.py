@@ -104,8 +104,9 @@ def uniformity(r: np.ndarray, n_draws: int, bins: int, rng) -> dict:
 
 
 def run(replicates: int = 200, draws: int = 99, seed: int = 0, bins: int = 10, scenarios=tuple(SCENARIOS),
-        progress: bool = False, covariance: str | None = None) -> pd.DataFrame:
-    """The SBC table: one row per (scenario, parameter) with n, chi2_p, ks_p, and the replicates left out."""
+        progress: bool = False, covariance: str | None = None, moves: int = 0) -> pd.DataFrame:
+    """The SBC table: one row per (scenario, parameter) with n, chi2_p, ks_p, and the replicates left out;
+    ``moves``: collapsed component moves per Gibbs sweep (``fit_laplace(moves=)``)."""
     import jax
 
     from bayes_cliff.maps.em import fit_em
@@ -120,7 +121,7 @@ def run(replicates: int = 200, draws: int = 99, seed: int = 0, bins: int = 10, s
         cells, w, means, covs = simulate(name, replicates, rng, priors)
         key = jax.random.fold_in(jax.random.key(seed), i)
         em = fit_em(cells, priors, jax.random.fold_in(key, 0), progress=progress)
-        extra = {} if covariance is None else {"covariance": covariance}
+        extra = ({} if covariance is None else {"covariance": covariance}) | ({"moves": moves} if moves else {})
         post = fit_laplace(cells, em, priors, jax.random.fold_in(key, 1), num_draws=draws, progress=progress, **extra)
         table = ranks(post, w, means, covs)
         for par in ("mu_theta", "mu_rho"):
@@ -137,8 +138,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--scenarios", nargs="*", default=list(SCENARIOS), choices=list(SCENARIOS))
     p.add_argument("--covariance", choices=["conjugate", "laplace", "gibbs"], default=None,
                    help="the posterior map's (mu, Sigma) draws (default: fit_laplace's default)")
+    p.add_argument("--moves", type=int, default=0, help="Gibbs: collapsed component moves per sweep (default 0)")
     a = p.parse_args(argv)
-    table = run(a.replicates, a.draws, a.seed, scenarios=tuple(a.scenarios), covariance=a.covariance)
+    table = run(a.replicates, a.draws, a.seed, scenarios=tuple(a.scenarios), covariance=a.covariance, moves=a.moves)
     print(table.to_string(index=False))
     return 0
 

@@ -154,6 +154,21 @@ def main(argv=None) -> int:
     print(f"one sweep of {args.loop_cells} cells ({int(sub.counts.sum()):,} observations, sizes "
           f"{int(sub.counts.min())}..{int(sub.counts.max())}): vectorised {vec * 1e3:.1f} ms, plain loop "
           f"{loop * 1e3:.0f} ms: {loop / vec:.0f}x; load {os.getloadavg()[0]:.1f}", flush=True)
+    # the exact power-posterior sweep (people counted) without and with one collapsed component move
+    _, s_pp = effective_counts(sub, 1.0)
+    steps = gibbs.move_steps(point.weights, point.covs, sub.counts, s_pp, active)
+    data = data._replace(scale=jnp.asarray(s_pp, jnp.float32), steps=jnp.asarray(steps))
+    state = state._replace(loglik=gibbs.log_likelihood(state, data, 2))
+    for moves in (0, 1):
+        step = jax.jit(lambda st, key, m=moves: gibbs.sweep(st, data, key, priors, moves=m))
+        jax.block_until_ready(step(state, jax.random.key(0)))
+        t = time.perf_counter()
+        st = state
+        for i in range(args.loop_sweeps):
+            st = step(st, jax.random.key(i))
+        jax.block_until_ready(st)
+        print(f"exact sweep (s = n_eff / n), {moves} collapsed move(s): "
+              f"{(time.perf_counter() - t) / args.loop_sweeps * 1e3:.1f} ms; load {os.getloadavg()[0]:.1f}", flush=True)
     return 0
 
 

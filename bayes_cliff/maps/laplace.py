@@ -404,7 +404,7 @@ def empty_slot_draws(w, act, n_eff, priors: Priors, key):
 def fit_laplace(cells, init: CliffMap, priors: Priors | None = None, key: jax.Array | None = None, *,
                 num_draws: int = 100, newton_steps: int = 0, min_precision: float = 1.0, windings: int | None = None,
                 student_t: bool = True, per_person: float | None = PER_PERSON, covariance: str = COVARIANCE,
-                empty_slots: bool = True, burn_in: int = 20, thin: int = 1, power: str = "exact",
+                empty_slots: bool = True, burn_in: int = 20, thin: int = 1, power: str = "exact", moves: int = 0,
                 row_length: int = 64, chunk: int = 256, progress: bool = True, return_info: bool = False):
     """Posterior CLiFF map (``num_draws`` draws) by a per-cell Laplace approximation at the MAP (module docstring).
 
@@ -432,6 +432,10 @@ def fit_laplace(cells, init: CliffMap, priors: Priors | None = None, key: jax.Ar
     :param thin: with ``"gibbs"``: sweeps between kept draws [count].
     :param power: with ``"gibbs"`` and s < 1: ``"exact"`` (the power posterior NUTS samples, a Metropolis–Hastings
         step per sweep) or ``"composite"`` (Π_i Σ_k (w_k N_k)^s; :func:`bayes_cliff.maps.gibbs.sweep`).
+    :param moves: with ``"gibbs"`` and ``"exact"``: collapsed component moves per sweep on the marginal power
+        posterior (:func:`bayes_cliff.maps.gibbs.component_move`; one more pass over the data each, so ≈ +40 % time
+        per move). 0 (default): off; they speed up broad components only over chains of thousands of sweeps
+        (docs/bayesian-maps.md, *The default draws*), so use them with a large ``thin``.
     :param empty_slots: also draw the slots the point map left empty, with their posterior weight and their
         prior (:func:`empty_slot_draws`): every slot is then in the mask, and the added ones are flagged in the
         map's ``prior_only`` (:class:`CliffMap`; NetCDF variable ``prior_only``). Better held-out scores and
@@ -461,7 +465,7 @@ def fit_laplace(cells, init: CliffMap, priors: Priors | None = None, key: jax.Ar
     _, scale = effective_counts(cells, per_person)
     if covariance == "gibbs":
         return _fit_gibbs(cells, init, point, priors, key, scale, t0, num_draws=int(num_draws), per_person=per_person,
-                          empty_slots=empty_slots, burn_in=int(burn_in), thin=int(thin), power=power,
+                          empty_slots=empty_slots, burn_in=int(burn_in), thin=int(thin), power=power, moves=int(moves),
                           windings=GIBBS_WINDINGS if windings is None else int(windings),
                           row_length=int(row_length), progress=progress, return_info=return_info)
     u, gain, dec = _newton(u, theta_ref, active, free, rows, priors, steps=int(newton_steps), chunk=int(chunk),
@@ -514,7 +518,7 @@ def _finish(point, init, w, means, covs, act, prior_only, info, num_draws: int, 
 
 
 def _fit_gibbs(cells, init, point, priors, key, scale, t0, *, num_draws, per_person, empty_slots, burn_in, thin,
-               power, windings, row_length, progress, return_info):
+               power, windings, row_length, progress, return_info, moves=0):
     """``fit_laplace(covariance="gibbs")``: the blocked Gibbs draws of the fitted components, then the prior-only
     empty slots as for the other options."""
     from bayes_cliff.maps.gibbs import gibbs_draws
@@ -522,7 +526,7 @@ def _fit_gibbs(cells, init, point, priors, key, scale, t0, *, num_draws, per_per
     k_draw, k_empty = jax.random.split(key)
     w, means, covs, active, ginfo = gibbs_draws(cells, point, priors, k_draw, scale=scale, num_draws=num_draws,
                                                 burn_in=burn_in, thin=thin, windings=windings, power=power,
-                                                row_length=row_length, progress=progress)
+                                                row_length=row_length, progress=progress, moves=moves)
     act = np.broadcast_to(active, w.shape)
     prior_only = None
     if empty_slots and not active.all():

@@ -1,5 +1,6 @@
 """The blocked Gibbs posterior: exact conjugate cases, wider than conditional draws where components overlap,
-the seam, reproducibility, bad cells."""
+the seam, reproducibility, bad cells, the collapsed component moves (prior kept, same posterior as the data
+augmentation, Jacobian)."""
 
 from __future__ import annotations
 
@@ -138,3 +139,107 @@ def test_bad_cells_through_fit_laplace_give_finite_draws():
     assert not np.asarray(post.fitted().mask)[:, 3].any()
     lp = np.asarray(post.log_prob(np.array([2.0, 1.0, 4.0, 4.0]), np.array([1.0, 1.2, 1.0, 0.8]), np.arange(4)))
     assert np.isfinite(lp).all()
+
+
+def test_the_weight_move_jacobian_is_exact():
+    """w_k ← w_k e^η / Z, the others / Z (Z = 1 + w_k (e^η − 1)) has Jacobian e^η / Z^K on the simplex (K = 3 by
+    finite differences in the free coordinates (w_1, w_2))."""
+    w, eta = np.array([0.2, 0.5, 0.3]), 0.7
+
+    def move(f):
+        ww = np.r_[f, 1.0 - f.sum()]
+        out = ww.copy()
+        out[0] *= np.exp(eta)
+        return (out / (1.0 + ww[0] * np.expm1(eta)))[:2]
+
+    h = 1e-6
+    jac = np.stack([(move(w[:2] + h * e) - move(w[:2] - h * e)) / (2 * h) for e in np.eye(2)], -1)
+    assert np.linalg.det(jac) == pytest.approx(np.exp(eta) / (1.0 + 0.2 * np.expm1(eta)) ** 3, rel=1e-6)
+
+
+def _move_chain(cells, em, pri, s, n_draws, per_draw, key):
+    """(weights, means, covs) every ``per_draw`` collapsed component moves alone (no data augmentation)."""
+    from bayes_cliff.maps import gibbs
+    from bayes_cliff.maps.cells import pack_rows
+
+    point = em.posterior_mean()
+    active = np.asarray(point.mask, bool)
+    pk = pack_rows(cells, 64)
+    steps = gibbs.move_steps(point.weights, point.covs, cells.counts, np.maximum(s, 1.0 / cells.counts), active)
+    data = gibbs.Data(jnp.asarray(pk.values), jnp.asarray(pk.mask), jnp.asarray(pk.row_cell),
+                      jnp.asarray(s, jnp.float32), jnp.asarray(active), jnp.asarray(steps))
+    st = gibbs._start(point, active)
+    st = st._replace(loglik=gibbs.log_likelihood(st, data, 1))
+
+    def step(x, k):
+        x = jax.lax.fori_loop(0, per_draw, lambda i, y: gibbs.component_move(y, data, jax.random.fold_in(k, i), pri,
+                                                                              1), x)
+        return x, (x.weights, x.means, x.covs)
+
+    out = jax.jit(lambda st, keys: jax.lax.scan(step, st, keys)[1])(st, jax.random.split(key, n_draws))
+    return tuple(np.asarray(a, np.float64) for a in out)
+
+
+def _two_components():
+    rng = np.random.default_rng(7)
+    x = np.r_[_draw(rng, [1.0, 1.0], [[2.25, 0.0], [0.0, 0.09]], 30),  # broad: σθ 1.5 rad
+              _draw(rng, [4.0, 1.3], [[0.04, 0.0], [0.0, 0.02]], 20)]
+    cells = _cells([x], people=np.array([25]))
+    pri = dataclasses.replace(PRIORS, n_components=2)
+    return cells, pri, fit_em(cells, pri, jax.random.key(0), progress=False)
+
+
+@pytest.mark.slow
+def test_collapsed_moves_alone_sample_the_prior_without_data():
+    """s = 0: the moves alone must leave the prior invariant: Dirichlet(0.5, 0.5) weights (mean 1/2, variance 1/8),
+    Σ ~ IW(ν, Ψ) (quartiles of Σθθ, Σρρ; correlation centred on 0)."""
+    from bayes_cliff.maps.gibbs import inverse_wishart
+
+    cells, pri, em = _two_components()
+    w, _, c = (a[300:, 0] for a in _move_chain(cells, em, pri, np.zeros(1), 3000, 50, jax.random.key(3)))
+    np.testing.assert_allclose(w.mean(0), 0.5, atol=0.05)
+    np.testing.assert_allclose(w.var(0), 0.125, rtol=0.15)
+    iw, _ = inverse_wishart(jax.random.key(5), jnp.full((50_000,), pri.cov_df),
+                            jnp.broadcast_to(jnp.asarray(pri.psi()), (50_000, 2, 2)))
+    iw = np.asarray(iw, np.float64)
+    for i in (0, 1):
+        ref = np.percentile(iw[:, i, i], [25, 50, 75])
+        for k in (0, 1):
+            np.testing.assert_allclose(np.percentile(c[:, k, i, i], [25, 50, 75]), ref, rtol=0.15)
+    assert np.abs(np.median(c[..., 0, 1] / np.sqrt(c[..., 0, 0] * c[..., 1, 1]), 0)).max() < 0.1
+
+
+@pytest.mark.slow
+def test_collapsed_moves_alone_sample_the_same_power_posterior_as_the_data_augmentation():
+    """A broad component (σθ 1.5 rad) beside a narrow one, s = 1/2: a chain of collapsed component moves only
+    (z and j summed out) and the data-augmentation chain with and without the moves give the same posterior means
+    and sds of the weights and means (three exact kernels of one target)."""
+    cells, pri, em = _two_components()
+    assert int(np.asarray(em.mask).sum()) == 2
+    s = np.array([0.5])
+    runs = [gibbs_draws(cells, em, pri, jax.random.key(k), scale=s, num_draws=1500, burn_in=200, thin=8, moves=m,
+                        relabel=False, progress=False)[:3] for k, m in ((1, 0), (2, 1))]
+    runs.append(tuple(a[200:] for a in _move_chain(cells, em, pri, s, 1700, 20, jax.random.key(3))))
+    centre = np.asarray(em.posterior_mean().means[..., 0])
+    summ = [(w[:, 0].mean(0), wrap_pi(m[..., 0] - centre)[:, 0], m[:, 0, :, 1]) for w, m, _ in runs]
+    ref_w, ref_t, ref_r = summ[0]
+    for w, t, r in summ[1:]:
+        np.testing.assert_allclose(w, ref_w, atol=0.05)
+        np.testing.assert_allclose(t.std(0), ref_t.std(0), rtol=0.25)
+        np.testing.assert_allclose(r.std(0), ref_r.std(0), rtol=0.25)
+        np.testing.assert_allclose(t.mean(0), ref_t.mean(0), atol=float(0.3 * ref_t.std(0).max()))
+        np.testing.assert_allclose(r.mean(0), ref_r.mean(0), atol=float(0.3 * ref_r.std(0).max()))
+    assert ref_t.std(0).max() > 0.2  # the broad component's μθ is spread (not a concentrated case)
+
+
+@pytest.mark.parametrize("power", ["exact", "composite"])
+def test_moves_run_with_either_power_and_are_counted(power):
+    """``moves=1`` with the exact target counts its acceptance; the composite target takes no moves (NaN)."""
+    rng = np.random.default_rng(1)
+    cells = _cells([_draw(rng, [1.0, 1.0], [[0.1, 0.0], [0.0, 0.04]], 40)], people=np.array([10]))
+    pri = dataclasses.replace(PRIORS, n_components=2)
+    em = fit_em(cells, pri, jax.random.key(0), progress=False)
+    w, m, c, _, info = gibbs_draws(cells, em, pri, jax.random.key(1), scale=np.array([0.25]), num_draws=20,
+                                   power=power, moves=1, progress=False)
+    assert np.isfinite(w).all() and np.isfinite(m).all() and np.isfinite(c).all()
+    assert (0.0 < info.move_acceptance < 1.0) if power == "exact" else np.isnan(info.move_acceptance)
