@@ -263,7 +263,7 @@ def update_visited(cells: RaggedCells, cmap: CliffMap, stats: MapStats, priors, 
                               mask=to_device(run.alive))
     new, perm = sort_components(new)
     # statistics under the final mixtures: old (re-centred, pruned slots dropped) + E-step of the new samples
-    take = lambda a: np.take_along_axis(a, perm.reshape(perm.shape + (1,) * (a.ndim - 2)), 1)  # noqa: E731
+    take = partial(_slots, order=perm)
     s1o, s2o = recentre(take(stats.n), take(stats.s1), take(stats.s2), take(np.asarray(cmap.means, np.float64)),
                         np.asarray(new.means, np.float64))
     n, s1, s2 = take(run.n), take(run.s1), take(run.s2)
@@ -273,16 +273,18 @@ def update_visited(cells: RaggedCells, cmap: CliffMap, stats: MapStats, priors, 
     return new, st, run.n_iter, run.loglik, run.ll_new
 
 
-def sort_components(cmap: CliffMap) -> tuple[CliffMap, np.ndarray]:
-    """Components by decreasing weight, dead slots last (weight 0, mean 0, identity covariance); also returns
-    the order (new slot i was slot ``order[c, i]``)."""
+def _slots(a, order) -> np.ndarray:
+    """``a`` (C, K, ...) with each cell's component slots in ``order`` (C, K')."""
+    a = np.asarray(a)
+    return np.take_along_axis(a, order.reshape(order.shape + (1,) * (a.ndim - 2)), 1)
+
+
+def sort_components(cmap: CliffMap, key=None) -> tuple[CliffMap, np.ndarray]:
+    """Components by decreasing ``key`` (C, K) ≥ 0 (default: the weight), dead slots last (weight 0, mean 0,
+    identity covariance); also returns the order (new slot i was slot ``order[c, i]``)."""
     w, mask = np.asarray(cmap.weights, np.float64), np.asarray(cmap.mask, bool)
-    order = np.argsort(-np.where(mask, w, -1.0), axis=1, kind="stable")
-
-    def take(a):
-        a = np.asarray(a)
-        return np.take_along_axis(a, order.reshape(order.shape + (1,) * (a.ndim - 2)), 1)
-
+    order = np.argsort(-np.where(mask, w if key is None else key, -1.0), axis=1, kind="stable")
+    take = partial(_slots, order=order)
     w, means, covs, mask = take(w), take(cmap.means), take(cmap.covs), take(mask)
     w = np.where(mask, w, 0.0)
     w = w / np.maximum(w.sum(1, keepdims=True), 1e-30)
@@ -295,22 +297,21 @@ def sort_components(cmap: CliffMap) -> tuple[CliffMap, np.ndarray]:
 def birth_start(cmap: CliffMap, stats: MapStats, fresh: CliffMap, n_new) -> tuple[CliffMap, MapStats]:
     """A start with components born in visited cells: each cell's live components (sorted by weight, their
     statistics with them) followed, in its dead slots, by the components of ``fresh`` (the same cells fitted on
-    the new samples alone) that are farthest from the old ones (:func:`_by_novelty`; the heaviest first was 0.002
+    the new samples alone) that are farthest from the old ones (:func:`novelty`; the heaviest first was 0.002
     nats/obs worse on the next hours' tracks: docs/scaling.md); weights by effective counts, old N·w_k and new
     n_new·w_j. Slots as ``cmap``."""
     old, perm = sort_components(cmap)
-    new = _by_novelty(old, sort_components(fresh)[0])
+    new = sort_components(fresh, key=novelty(old, fresh))[0]
     k, k2 = old.n_components, new.n_components
     live = np.asarray(old.mask).sum(1)
     slot = np.arange(k)[None, :] - live[:, None]  # the fresh component that fills slot s of a cell
     idx = np.clip(slot, 0, k2 - 1)
     born = (slot >= 0) & (slot < k2)
-    born &= np.take_along_axis(np.asarray(new.mask), idx, 1)
+    born &= _slots(new.mask, idx)
 
     def pick(a_old, a_new):
-        a_old, a_new = np.asarray(a_old), np.asarray(a_new)
-        got = np.take_along_axis(a_new, idx.reshape(idx.shape + (1,) * (a_new.ndim - 2)), 1)
-        return np.where(born.reshape(born.shape + (1,) * (a_new.ndim - 2)), got, a_old)
+        a_old, got = np.asarray(a_old), _slots(a_new, idx)
+        return np.where(born.reshape(born.shape + (1,) * (got.ndim - 2)), got, a_old)
 
     n_old = np.asarray(stats.count, np.float64)[:, None]
     w = np.where(np.asarray(old.mask), np.asarray(old.weights) * n_old, 0.0)
@@ -320,27 +321,23 @@ def birth_start(cmap: CliffMap, stats: MapStats, fresh: CliffMap, n_new) -> tupl
     w = w / np.maximum(w.sum(1, keepdims=True), 1e-30)
     start = dataclasses.replace(old, weights=f32(w), means=f32(pick(old.means, new.means)),
                                 covs=f32(pick(old.covs, new.covs)), mask=to_device(mask))
-    take = lambda a: np.take_along_axis(a, perm.reshape(perm.shape + (1,) * (a.ndim - 2)), 1)  # noqa: E731
+    take = partial(_slots, order=perm)
     return start, stats._replace(n=take(stats.n), s1=take(stats.s1), s2=take(stats.s2))
 
 
-def _by_novelty(old: CliffMap, new: CliffMap) -> CliffMap:
-    """``new``'s live components per cell ordered by how far they are from the cell's old ones: w_j · min_k d²_jk,
-    d² the Mahalanobis distance of the means (θ wrapped) under Σ_j + Σ_k (a cell without old components: by
-    weight); dead slots last."""
+def novelty(old: CliffMap, new: CliffMap) -> np.ndarray:
+    """How far each of ``new``'s components is from the same cell's live ``old`` ones (C, K): w_j · min_k d²_jk,
+    d² the Mahalanobis distance of the means (θ wrapped) under Σ_j + Σ_k; in a cell without old components
+    the weight w_j (births order the fitted components by it, :func:`birth_start`)."""
     mo, mn = np.asarray(old.means, np.float64), np.asarray(new.means, np.float64)
     d = mn[:, :, None, :] - mo[:, None, :, :]
     d[..., 0] = wrap_pi(d[..., 0])
     cov = np.asarray(new.covs, np.float64)[:, :, None] + np.asarray(old.covs, np.float64)[:, None, :]
     d2 = np.einsum("cjki,cjkil,cjkl->cjk", d, np.linalg.inv(cov), d)
+    has_old = np.asarray(old.mask).any(1)[:, None]
     d2 = np.where(np.asarray(old.mask)[:, None, :], d2, np.inf).min(2)
     w = np.asarray(new.weights, np.float64)
-    score = np.where(np.isfinite(d2), w * d2, 1e30 + w)
-    score = np.where(np.asarray(new.mask), score, -1.0)
-    order = np.argsort(-score, axis=1, kind="stable")
-    take = lambda a: np.take_along_axis(np.asarray(a), order.reshape(order.shape + (1,) * (np.asarray(a).ndim - 2)), 1)  # noqa: E731
-    return dataclasses.replace(new, weights=f32(take(new.weights)), means=f32(take(new.means)),
-                               covs=f32(take(new.covs)), mask=to_device(take(new.mask)))
+    return w * np.where(has_old, d2, 1.0)
 
 
 def bic(loglik, cmap: CliffMap, count) -> np.ndarray:
