@@ -28,17 +28,25 @@ DECAYS = (1.0, 0.5, 0.2, 0.05)
 def conditioned_maps(train: dict, others: dict, decays, key, **fit_kw) -> dict:
     """{(h, d): CliffMap}: for each hour h of ``train`` ({hour: Trajectories}), the map of ``others[h]`` (the
     tracks of every other hour) updated with hour h at decay d; ``fit_kw`` go to ``bc.fit`` (e.g. ``resolution``,
-    ``config``)."""
+    ``config``, a dict or TOML path). The maps keep statistics only (``[fit] keep_samples = 0``): a cell that kept
+    its samples would not decay them, and here the decay is what weighs the other hours by d in every cell."""
+    import copy
+
     import jax
 
     import bayes_cliff as bc
+    from bayes_cliff import config as config_mod
     from bayes_cliff.maps.update import update
 
+    cfg = copy.deepcopy(dict(config_mod.load(fit_kw.pop("config", None))))
+    cfg["fit"] = {**cfg.get("fit", {}), "keep_samples": 0}
     out = {}
     for h in sorted(train):
-        base = bc.fit(others[h], key=jax.random.fold_in(key, h), return_stats=True, progress=False, **fit_kw)
+        base = bc.fit(others[h], key=jax.random.fold_in(key, h), return_stats=True, progress=False, config=cfg,
+                      **fit_kw)
         for d in decays:
-            out[(h, float(d))] = update(base, train[h], decay=float(d), key=jax.random.fold_in(key, 1000 + h)).map
+            out[(h, float(d))] = update(base, train[h], decay=float(d), key=jax.random.fold_in(key, 1000 + h),
+                                        config=cfg).map
     return out
 
 

@@ -213,13 +213,15 @@ def cmd_update(args) -> int:
         return bc.read(str(folder / "*.csv"), "atc-1hz")
 
     t0 = time.perf_counter()
-    start = bc.fit(history(hist), key=key, return_stats=True, progress=False)
+    cfg = {"fit": {"keep_samples": args.keep_samples}} if args.keep_samples is not None else None
+    start = bc.fit(history(hist), key=key, return_stats=True, progress=False, config=cfg)
     print(f"start map (hours 9-11): {time.perf_counter() - t0:.1f} s, {start.map.n_locations} cells; load {_load()}")
     sc = score(start.map, test[12])
     rows.append({"after": "9-11", "test_hour": 12, "method": "fit", "decay": None, "loglik": sc["loglik_mean"],
                  "n_obs": sc["n_obs"], "wall_s": time.perf_counter() - t0, "load": _load()})
     online = {d: start for d in args.decays}
     opts = {k: v for k, v in (("birth_iter", args.birth_iter), ("birth_max_iter", args.birth_max_iter)) if v}
+    opts["config"] = cfg
     for h in (13, 14, 15, 16):
         hist.append(h)
         th = h + 1 if h < 16 else 16
@@ -366,6 +368,7 @@ def main(argv: list[str] | None = None) -> int:
     u.add_argument("--birth-max-iter", type=int, help="update(..., birth_max_iter=) (default: update's)")
     u.add_argument("--tag", default="", help="suffix of the CSV name (scale_update{tag}.csv)")
     u.add_argument("--seed", type=int, default=0, help="key of the fits and updates (jax.random.key(seed))")
+    u.add_argument("--keep-samples", type=int, help="[fit] keep_samples of the start map and the updates")
     c = sub.add_parser("update-cli")
     c.add_argument("--repeats", type=int, default=3)
     c.add_argument("--tag", default="", help="suffix of the CSV name (scale_update_cli{tag}.csv)")

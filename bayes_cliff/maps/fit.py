@@ -57,6 +57,8 @@ class FitSettings:
     select: str = "bic"  #: components per cell: "bic" (chosen by the data, maps/select.py) or "fixed" (K slots)
     max_components: int = 5  #: with select = "bic": K_max, the slots EM fits before BIC chooses 1..K_max per cell
     covariance: str = "gibbs"  #: engine laplace: "gibbs", "conjugate" or "laplace" draws (maps/laplace.py)
+    keep_samples: int = 512  #: cells with at most this many moving samples keep them in the map's statistics, so
+    #: that an online update fits them on all their data (maps/mapstats.py, maps/update.py); 0: none kept
 
 
 @dataclass(frozen=True)
@@ -98,6 +100,8 @@ def _check_values(s: Settings, source: str) -> None:
         problems.append(f"[grid] min_count must be >= 1 (got {g.min_count})")
     if f.windings < 0 or f.max_iter < 0 or f.round_steps < 1 or f.row_length < 1 or f.init_size < 1:
         problems.append("[fit] windings and max_iter must be >= 0; round_steps, row_length and init_size >= 1")
+    if f.keep_samples < 0:
+        problems.append(f"[fit] keep_samples must be >= 0 (got {f.keep_samples})")
     if f.max_components < 1:
         problems.append(f"[fit] max_components must be >= 1 (got {f.max_components})")
     if f.select not in ("bic", "fixed"):

@@ -349,7 +349,10 @@ def read_online(path: str | Path):
                          "`bayes-cliff fit --out MAP.nc` to get a map that can be updated")
     ds = _load_nc(path)  # opened once for the map and its statistics
     cmap = _map_of(ds, path)
-    stats = stats_from_dataset(ds)
+    try:
+        stats = stats_from_dataset(ds)
+    except SettingsError as err:
+        raise InputError(str(path), str(err)) from None
     if stats is None:
         raise InputError(str(path), "has no sufficient statistics (written without them, e.g. by an SVI fit or an "
                          "older version): refit it with `bayes-cliff fit ... --out MAP.nc` (EM), which stores them")

@@ -287,7 +287,16 @@ def with_stats(cells: RaggedCells, cmap: CliffMap, fit_settings, origin=(0.0, 0.
     n, s1, s2 = cell_stats(kept, cmap, windings=fit_settings.windings, row_length=fit_settings.row_length)
     stats = MapStats(n=n, s1=s1, s2=s2, count=kept.counts.astype(np.float64),
                      samples=np.asarray(samples, np.float64)[keep], origin=(float(origin[0]), float(origin[1])))
-    return OnlineMap(cmap, stats)
+    return OnlineMap(cmap, keep_small(stats, kept, int(getattr(fit_settings, "keep_samples", 0))))
+
+
+def keep_small(stats: MapStats, cells: RaggedCells, cap: int) -> MapStats:
+    """``stats`` (of ``cells``, same order) with the moving samples of the cells that have at most ``cap`` of them
+    (:class:`~.mapstats.MapStats` ``kept``); the other cells keep none."""
+    small = np.asarray(cells.counts) <= cap if cap > 0 else np.zeros(cells.n_cells, bool)
+    idx = np.flatnonzero(small)
+    sub = cells.take(idx)
+    return stats.with_kept().put_kept(idx, sub.values, sub.counts)
 
 
 def fit_cells(cells: RaggedCells, samples: np.ndarray, priors, fit_settings, key, *, progress: bool = False,

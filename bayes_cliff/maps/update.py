@@ -17,7 +17,12 @@ seen, centred on its means) and a new batch of trajectories:
   fit below gives them their components and stepwise EM (with no old statistics) refines them, in the same
   buckets as the visited cells (``births=False``: fitted from scratch by the ``[fit]`` EM, k-means++ seeded by
   ``key``);
-* **untouched cells** keep their mixtures (their statistics decay with the rest).
+* **untouched cells** keep their mixtures (their statistics decay with the rest);
+* **kept samples** (``[fit] keep_samples``, 512 by default; 0: off): a cell with at most that many moving samples
+  keeps them (:class:`~bayes_cliff.maps.mapstats.MapStats` ``kept``; ``kept_decay``, 1 by default, would thin
+  them: :func:`thin`). When the batch visits such a cell, its kept and new samples run the stepwise EM and the
+  births together with no old statistics (``explicit`` in :func:`update_with_births`), so all its data choose its
+  components again; a cell that grows past ``keep_samples`` drops them and goes on from its statistics.
 
 **Births** (``births=True``, the default): the BIC choice of :mod:`~.select` leaves cells seen little with one
 component, and stepwise EM alone never adds one. So the visited cells are also fitted on the new samples alone
@@ -51,6 +56,7 @@ from bayes_cliff.maps.em import EMParams, PriorArrays, SuffStats, log_prior, m_s
 from bayes_cliff.maps.mapstats import MapStats, OnlineMap
 from bayes_cliff.maps.stream import (
     _next_pow2,
+    cell_stats,
     centres_of,
     concat_online,
     encode,
@@ -64,6 +70,9 @@ DEFAULT_DECAY = 0.8
 #: visited cells whose new moving samples are fewer than this share of their effective (decayed) count run no EM
 #: (off by default; defaults chosen on the ATC hours 9-11 -> 13 only, scored on hour 14 ``_test``)
 SKIP_SHARE: float | None = None
+#: forgetting factor of kept samples (``[fit] keep_samples``): 1 keeps them all (a small cell needs all its data
+#: to choose its components; the ATC hours' validation score, docs/scaling.md)
+KEPT_DECAY = 1.0
 #: births screen (:func:`birth_screen`, nats; None: every visited cell with a free slot gets a birth run)
 BIRTH_GAIN: float | None = 0.0
 #: births fit only where the new samples fit the cell worse than its old data by this much (:func:`surprise`)
@@ -75,6 +84,9 @@ BIRTH_SURPRISE: float | None = None
 BIRTH_INIT_SIZE: int | None = 128
 BIRTH_LLOYD: int | None = 3
 BIRTH_FIRST_CAP: int = 0
+#: the births fit's EM iterations after its BIC choice (None: ``birth_iter``; 0: none, the stepwise EM that follows
+#: refines the born components: a quarter of the first update's time on ATC, docs/scaling.md)
+BIRTH_REFIT_ITER: int | None = 0
 BIRTH_FIRST_WINDINGS: int | None = None
 #: with ``births=False``, the from-scratch fit of cells new to the map: its BIC first pass's windings (None: the
 #: ``[fit]`` windings, as above) and its smallest row bucket (None: the fit's full bucket, whose programs a fit
@@ -359,7 +371,8 @@ def fit_births(cells: RaggedCells, priors, fit_settings, key, *, iters: int) -> 
         from bayes_cliff.maps.select import fit_selected
 
         priors = dataclasses.replace(priors, n_components=int(f.max_components))
-        return fit_selected(cells, priors, key, max_iter=iters, first_iter=iters, refit_iter=iters,
+        return fit_selected(cells, priors, key, max_iter=iters, first_iter=iters,
+                            refit_iter=iters if BIRTH_REFIT_ITER is None else BIRTH_REFIT_ITER,
                             first_cap=BIRTH_FIRST_CAP, first_windings=BIRTH_FIRST_WINDINGS, **opts)
     from bayes_cliff.maps.em import fit_em
 
@@ -399,7 +412,7 @@ def surprise(ll_total, ll_new, n_old, n_new) -> np.ndarray:
 def update_with_births(cells: RaggedCells, cmap: CliffMap, stats: MapStats, priors, fit_settings, key, *,
                        max_iter: int, tol: float, k_max: int, birth_iter: int = 10, birth_max_iter: int = 20,
                        frozen=None, birth_gain: float | None = None, birth_surprise: float | None = None,
-                       fresh=None) -> tuple[CliffMap, MapStats]:
+                       fresh=None, explicit=None) -> tuple[CliffMap, MapStats]:
     """:func:`update_visited` from the map's mixtures and, in the cells with a free slot, again from the cell's
     mixture plus components born from a short fit of the new samples alone (:func:`fit_births`, the ``[fit]``
     selection, ``birth_iter`` iterations; :func:`birth_start`); per cell the result with the smaller BIC
@@ -410,6 +423,9 @@ def update_with_births(cells: RaggedCells, cmap: CliffMap, stats: MapStats, prio
     None: off): the births fit only in the cells whose :func:`surprise` (after the kept run) exceeds it.
     ``fresh`` (bool (C,)): cells new to the map (no live component, zero statistics): every component is born,
     they skip the kept run and the screens and always keep the born result, so they share the births' buckets.
+    ``explicit`` (bool (C,)): cells whose samples ``cells`` are all their data (kept samples and new ones, no old
+    statistics): the births fit of those samples is their whole birth start (no old slot, as a refit), without
+    the screen, and per cell BIC keeps it or the kept run.
     A cell whose births fit is not finite keeps the kept result (a fresh one: no component; dropped by the caller).
     (Trying births only where the new samples' own fit has more components than the cell was faster but missed
     the 0.02 nats/obs target at two of four ATC hours.)"""
@@ -418,6 +434,7 @@ def update_with_births(cells: RaggedCells, cmap: CliffMap, stats: MapStats, prio
     c = cells.n_cells
     frozen = np.zeros(c, bool) if frozen is None else np.asarray(frozen, bool)
     fresh = np.zeros(c, bool) if fresh is None else np.asarray(fresh, bool)
+    explicit = np.zeros(c, bool) if explicit is None else np.asarray(explicit, bool) & ~frozen
     seen = np.flatnonzero(~fresh)
     kept, kept_st, ll_kept, lln_kept = cmap, stats, np.zeros(c), np.zeros(c)
     if len(seen):
@@ -429,7 +446,7 @@ def update_with_births(cells: RaggedCells, cmap: CliffMap, stats: MapStats, prio
     free = (live < cmap.n_components) & ~frozen  # (a full cell's birth start is its own mixture)
     if birth_surprise is not None:
         free &= surprise(ll_kept, lln_kept, stats.count, cells.counts) > birth_surprise
-    cand = np.flatnonzero(free | fresh)
+    cand = np.flatnonzero(free | fresh | explicit)
     if len(cand) == 0:
         return kept, kept_st
     sub = cells.take(cand)
@@ -439,12 +456,16 @@ def update_with_births(cells: RaggedCells, cmap: CliffMap, stats: MapStats, prio
     cand, sub = cand[ok], sub.take(np.flatnonzero(ok))
     if birth_gain is not None and len(cand):
         n_born = np.minimum(cmap.n_components - live[cand], np.asarray(born_fit.mask).sum(1))
-        ok = fresh[cand] | birth_screen(new_loglik(sub, born_fit, priors, fit_settings), lln_kept[cand], n_born,
-                                        stats.count[cand] + sub.counts, birth_gain)
+        ok = fresh[cand] | explicit[cand] | birth_screen(new_loglik(sub, born_fit, priors, fit_settings),
+                                                         lln_kept[cand], n_born, stats.count[cand] + sub.counts,
+                                                         birth_gain)
         cand, sub, born_fit = cand[ok], sub.take(np.flatnonzero(ok)), born_fit.take(np.flatnonzero(ok))
     if len(cand) == 0:
         return kept, kept_st
-    start, start_st = birth_start(cmap.take(cand), stats.take(cand), born_fit, sub.counts)
+    old = cmap.take(cand)
+    if explicit[cand].any():  # the births fit of all a cell's data is the whole start (like a refit), no old slot
+        old = dataclasses.replace(old, mask=to_device(np.asarray(old.mask) & ~explicit[cand][:, None]))
+    start, start_st = birth_start(old, stats.take(cand), born_fit, sub.counts)
     born, born_st, _, ll_born, _ = update_visited(sub, start, start_st, priors, fit_settings,
                                                   max_iter=min(max_iter, birth_max_iter), tol=tol)
     count = stats.count[cand] + sub.counts
@@ -496,7 +517,9 @@ def map_keys(cmap: CliffMap, grid) -> np.ndarray:
 def _batch_cells(members, keys, grid) -> RaggedCells:
     """The moving samples of the batch in the cells ``keys`` (sorted), canonical order within a cell."""
     pos = np.searchsorted(keys, members.keys)
-    hit = (pos < len(keys)) & (keys[np.minimum(pos, len(keys) - 1)] == members.keys)
+    hit = np.zeros(len(members.keys), bool)
+    if len(keys):
+        hit = (pos < len(keys)) & (keys[np.minimum(pos, len(keys) - 1)] == members.keys)
     values, cell = members.values[hit], pos[hit]
     order = np.lexsort((values[:, 1], values[:, 0], cell))
     counts = np.bincount(cell, minlength=len(keys)).astype(np.int64)
@@ -507,9 +530,10 @@ def _batch_cells(members, keys, grid) -> RaggedCells:
 
 def update(online: OnlineMap, trajectories, *, decay: float = DEFAULT_DECAY, key: jax.Array | None = None,
            config=None, priors=None, resolution: float | None = None, radius: float | None = None, origin=None,
-           max_iter: int = 10, tol: float | None = None, births: bool = True, birth_iter: int = 3,
+           max_iter: int = 10, tol: float | None = None, births: bool = True, birth_iter: int = 4,
            birth_max_iter: int = 10, skip_share: float | None = SKIP_SHARE, birth_gain: float | None = BIRTH_GAIN,
-           birth_surprise: float | None = BIRTH_SURPRISE, progress: bool = False) -> OnlineMap:
+           birth_surprise: float | None = BIRTH_SURPRISE, kept_decay: float = KEPT_DECAY,
+           progress: bool = False) -> OnlineMap:
     """Update a map with a new batch of trajectories from its sufficient statistics (module docstring).
 
     :param online: an :class:`~bayes_cliff.maps.mapstats.OnlineMap` (``bc.fit(..., return_stats=True)``,
@@ -526,11 +550,16 @@ def update(online: OnlineMap, trajectories, *, decay: float = DEFAULT_DECAY, key
         to stop (default the ``[fit] tol``).
     :param births: let visited cells gain components (:func:`update_with_births`: the cells are also fitted on
         the new samples alone, and per cell BIC keeps the stepwise result with or without the born components).
-        ``birth_iter``: most EM iterations of that fit, before and after its BIC choice (3; the born components
-        are refined by the stepwise EM that follows); ``birth_max_iter``: most stepwise iterations from the
+        ``birth_iter``: most EM iterations of that fit before its BIC choice (4; after it :data:`BIRTH_REFIT_ITER`,
+        none by default: the born components are refined by the stepwise EM that follows); in the cells that keep
+        their samples (``[fit] keep_samples``) that fit is on all their samples; ``birth_max_iter``: most stepwise
+        iterations from the
         birth start; ``birth_gain`` (nats, default 0; None: off): the birth run only in cells that pass
         :func:`birth_screen`; ``birth_surprise`` (None: off) a cheaper screen before the births fit
         (:func:`surprise`; it cost 0.002-0.004 nats/obs on hours 9-11 -> 13, so it is off by default).
+    :param kept_decay: forgetting factor of the kept samples (``[fit] keep_samples``; each survives an update with
+        this probability): 1, the default, keeps them all until the cell has ``keep_samples`` (chosen on the next
+        hours' ``_train`` tracks: docs/scaling.md).
     :param skip_share: visited cells whose new moving samples are fewer than this share of their effective count
         get one E-step and no EM (None, the default: off; 0.2 cost 0.001 nats/obs on 9-11 -> 13 and saved
         little).
@@ -546,6 +575,8 @@ def update(online: OnlineMap, trajectories, *, decay: float = DEFAULT_DECAY, key
     online.check()
     if not 0 < decay <= 1:
         raise SettingsError(f"decay must be in (0, 1] (got {decay})")
+    if not 0 < kept_decay <= 1:
+        raise SettingsError(f"kept_decay must be in (0, 1] (got {kept_decay})")
     if key is None:
         raise SettingsError("update needs a jax.random key (key=jax.random.key(seed))")
     grid = _grid_of(online, config, resolution, radius, origin)
@@ -557,7 +588,7 @@ def update(online: OnlineMap, trajectories, *, decay: float = DEFAULT_DECAY, key
         warnings.warn("update: the new batch has no observation in any cell; the map is unchanged", DataWarning,
                       stacklevel=2)
         return online
-    cmap, stats = online.map, online.stats.scaled(decay)
+    cmap, stats = online.map, _decayed(online.stats, decay, kept_decay, jax.random.fold_in(key, 3))
     keys = map_keys(cmap, grid)
     pos = np.searchsorted(keys, members.cell_keys)
     in_map = (pos < len(keys)) & (keys[np.minimum(pos, len(keys) - 1)] == members.cell_keys)
@@ -566,17 +597,119 @@ def update(online: OnlineMap, trajectories, *, decay: float = DEFAULT_DECAY, key
     np.add.at(stats.samples, pos[in_map], members.samples[in_map])
     visit = np.unique(pos[in_map & (members.moving > 0)])
     fresh = ~in_map & (members.moving >= grid.min_count)
+    # cells that keep their samples: the kept samples join the new ones, with no old statistics (all explicit)
+    exact = stats.exact
+    if kept_decay < 1:  # thinned: the statistics of the cells left alone are their kept samples' E-step again
+        stats = _kept_stats(stats, np.flatnonzero(exact & ~np.isin(np.arange(len(keys)), visit)), cmap, fset)
+    vcells = _merge_cells(_kept_cells(stats, visit, cmap), _batch_cells(members, keys[visit], grid))
+    stats = _explicit(stats, visit[exact[visit]])
     parts = [(keys, cmap, stats)]
     if births and (len(visit) or fresh.any()):
-        parts = _update_with_fresh(members, keys, visit, fresh, cmap, stats, priors, fset, grid, key,
+        parts = _update_with_fresh(members, keys, visit, vcells, fresh, cmap, stats, priors, fset, grid, key,
                                    max_iter=max_iter, tol=tol, birth_iter=birth_iter, birth_max_iter=birth_max_iter,
-                                   skip_share=skip_share, birth_gain=birth_gain, birth_surprise=birth_surprise)
+                                   skip_share=skip_share, birth_gain=birth_gain, birth_surprise=birth_surprise,
+                                   explicit=exact[visit])
     elif len(visit) or fresh.any():
-        parts = _update_plain(members, keys, visit, fresh, cmap, stats, priors, fset, grid, key, max_iter=max_iter,
-                              tol=tol, skip_share=skip_share, progress=progress)
+        parts = _update_plain(members, keys, visit, vcells, fresh, cmap, stats, priors, fset, grid, key,
+                              max_iter=max_iter, tol=tol, skip_share=skip_share, progress=progress)
     k = max(p[1].n_components for p in parts)
     parts = [(keys_, *_pad_components(m, st, k)) for keys_, m, st in parts]
-    return _assemble(parts, online.stats.updates + 1)
+    out = _assemble(parts, online.stats.updates + 1)
+    mine = np.flatnonzero(exact[visit])
+    return _keep(out, grid, int(fset.keep_samples), keys[visit[mine]], vcells.take(mine), members.cell_keys[fresh],
+                 _fresh_cells(members, fresh, grid) if fresh.any() else None)
+
+
+# ------------------------------------------------------------------------------------------------ kept samples
+def thin(stats: MapStats, decay: float, key) -> MapStats:
+    """The forgetting factor on the kept samples (:class:`~.mapstats.MapStats` ``kept``): each survives with
+    probability ``decay`` (seeded by ``key``), and a cell that keeps samples counts exactly the ones it keeps."""
+    exact = stats.exact
+    if not exact.any():
+        return stats
+    idx = np.flatnonzero(exact)
+    values, counts = stats.kept_values(idx)
+    if decay < 1:
+        rng = np.random.default_rng(np.asarray(jax.random.key_data(key)).ravel().tolist())
+        survive = rng.random(len(values)) < decay
+        cell = np.repeat(np.arange(len(idx)), counts)
+        values, counts = values[survive], np.bincount(cell[survive], minlength=len(idx))
+    count = stats.count.copy()
+    count[idx] = counts
+    return stats.put_kept(idx, values, counts)._replace(count=count)
+
+
+def _decayed(stats: MapStats, decay: float, kept_decay: float, key) -> MapStats:
+    """The forgetting factors: the statistics of the cells that keep no samples times ``decay``, those of the cells
+    that keep them times ``kept_decay``, and their kept samples thinned by it (:func:`thin`)."""
+    out = stats.scaled(decay)
+    exact = stats.exact
+    if exact.any() and kept_decay != decay:
+        idx = np.flatnonzero(exact)
+        part = stats.take(idx).scaled(kept_decay)
+        out = _put_stats(out, idx, part)
+        count, samples = out.count.copy(), out.samples.copy()
+        count[idx], samples[idx] = part.count, part.samples
+        out = out._replace(count=count, samples=samples)
+    return thin(out, kept_decay, key)
+
+
+def _kept_cells(stats: MapStats, idx, cmap: CliffMap) -> RaggedCells:
+    """The kept samples of cells ``idx`` as cells (centres from ``cmap``)."""
+    values, counts = stats.kept_values(idx)
+    ones = np.ones(len(idx), np.float32)
+    return RaggedCells(np.asarray(cmap.centres)[idx], values, np.r_[0, np.cumsum(counts)].astype(np.int64),
+                       counts.astype(np.int64), ones, ones, float(cmap.resolution), float(cmap.radius))
+
+
+def _kept_stats(stats: MapStats, idx, cmap: CliffMap, fset) -> MapStats:
+    """``stats`` with the E-step statistics of cells ``idx`` taken again from their (thinned) kept samples under
+    their mixtures (the cells the batch does not visit)."""
+    if len(idx) == 0:
+        return stats
+    n, s1, s2 = cell_stats(_kept_cells(stats, idx, cmap), cmap.take(idx), windings=int(fset.windings),
+                           row_length=int(fset.row_length))
+    return _put_stats(stats, idx, stats.take(idx)._replace(n=n, s1=s1, s2=s2))
+
+
+def _explicit(stats: MapStats, idx) -> MapStats:
+    """``stats`` with no old statistics in cells ``idx`` (their kept samples join the new ones, so all their data
+    are explicit; their effective count is the kept plus new samples)."""
+    if len(idx) == 0:
+        return stats
+    n, s1, s2 = stats.n.copy(), stats.s1.copy(), stats.s2.copy()
+    n[idx], s1[idx], s2[idx] = 0.0, 0.0, 0.0
+    return stats._replace(n=n, s1=s1, s2=s2)
+
+
+def _keep(online: OnlineMap, grid, cap: int, keys_exact, cells_exact: RaggedCells, keys_fresh,
+          cells_fresh) -> OnlineMap:
+    """The updated map with the samples of the cells that keep them: the visited cells that kept theirs (their kept
+    and new samples, ``cells_exact`` at ``keys_exact``) and the cells new to the map (``cells_fresh``), each while it
+    has at most ``cap`` (a cell with more keeps none from now on)."""
+    have = map_keys(online.map, grid)
+    stats = online.stats.with_kept()
+    for keys_, cells in ((keys_exact, cells_exact), (keys_fresh, cells_fresh)):
+        if cells is None or len(keys_) == 0:
+            continue
+        pos = np.searchsorted(have, keys_)
+        ok = (pos < len(have)) & (have[np.minimum(pos, len(have) - 1)] == keys_)  # (a new cell may be dropped)
+        idx = np.flatnonzero(ok)
+        sub = cells.take(idx)
+        small = sub.counts <= cap
+        values = sub.take(np.flatnonzero(small)).values
+        stats = stats.put_kept(pos[idx], values, np.where(small, sub.counts, -1))
+    return OnlineMap(online.map, stats)
+
+
+def _merge_cells(a: RaggedCells, b: RaggedCells) -> RaggedCells:
+    """Cell by cell, the samples of ``a`` followed by those of ``b`` (the same cells, in the same order)."""
+    counts = a.counts + b.counts
+    cell = np.r_[np.repeat(np.arange(a.n_cells), a.counts), np.repeat(np.arange(b.n_cells), b.counts)]
+    order = np.argsort(cell, kind="stable")
+    return b._replace(values=np.concatenate([a.values, b.values])[order],
+                      offsets=np.r_[0, np.cumsum(counts)].astype(np.int64), counts=counts.astype(np.int64))
+
 
 
 def _old_stats(stats: MapStats, visit, cells: RaggedCells) -> MapStats:
@@ -590,13 +723,13 @@ def _fresh_cells(members, fresh, grid) -> RaggedCells:
     return cells._replace(motion_ratio=(members.moving[fresh] / members.samples[fresh]).astype(np.float32))
 
 
-def _update_plain(members, keys, visit, fresh, cmap, stats, priors, fset, grid, key, *, max_iter, tol,
+def _update_plain(members, keys, visit, vcells, fresh, cmap, stats, priors, fset, grid, key, *, max_iter, tol,
                   skip_share, progress):
-    """Without births: stepwise EM of the visited cells; cells new to the map fitted from scratch (the ``[fit]``
-    EM, :func:`~.stream.fit_cells`)."""
+    """Without births: stepwise EM of the visited cells (their samples ``vcells``); cells new to the map fitted
+    from scratch (the ``[fit]`` EM, :func:`~.stream.fit_cells`)."""
     parts = [(keys, cmap, stats)]
     if len(visit):
-        cells = _batch_cells(members, keys[visit], grid)
+        cells = vcells
         old = _old_stats(stats, visit, cells)
         frozen = None if skip_share is None else cells.counts < skip_share * old.count
         new_map, new_stats = update_visited(cells, cmap.take(visit), old, priors, fset, max_iter=max_iter, tol=tol,
@@ -621,17 +754,17 @@ def _empty_cells_map(cells: RaggedCells, k: int) -> CliffMap:
                     radius=float(cells.radius))
 
 
-def _update_with_fresh(members, keys, visit, fresh, cmap, stats, priors, fset, grid, key, *, max_iter, tol,
-                       birth_iter, birth_max_iter, skip_share, birth_gain, birth_surprise):
-    """:func:`update_with_births` on the visited cells and the cells new to the map together (the new ones as
-    cells whose every component is born: the same short fit and stepwise EM, in the same buckets)."""
+def _update_with_fresh(members, keys, visit, vcells, fresh, cmap, stats, priors, fset, grid, key, *, max_iter, tol,
+                       birth_iter, birth_max_iter, skip_share, birth_gain, birth_surprise, explicit):
+    """:func:`update_with_births` on the visited cells (their samples ``vcells``) and the cells new to the map
+    together (the new ones as cells whose every component is born: the same short fit and stepwise EM, in the
+    same buckets); ``explicit`` (bool over ``visit``): cells whose ``vcells`` samples are all their data."""
     k_max = int(fset.max_components) if getattr(fset, "select", "fixed") == "bic" else priors.n_components
     k_max = max(k_max, cmap.n_components)
     fkeys = members.cell_keys[fresh]
     moving, samples = (np.asarray(a[fresh], np.float64) for a in (members.moving, members.samples))
     nv, blocks = len(visit), []
     if nv:
-        vcells = _batch_cells(members, keys[visit], grid)
         blocks.append((vcells, OnlineMap(*_pad_components(cmap.take(visit), _old_stats(stats, visit, vcells), k_max))))
     if len(fkeys):
         fcells = _fresh_cells(members, fresh, grid)
@@ -646,7 +779,8 @@ def _update_with_fresh(members, keys, visit, fresh, cmap, stats, priors, fset, g
     new_map, new_stats = update_with_births(cells, both.map, both.stats, priors, fset, jax.random.fold_in(key, 1),
                                             max_iter=max_iter, tol=tol, k_max=k_max, birth_iter=birth_iter,
                                             birth_max_iter=birth_max_iter, frozen=frozen, birth_gain=birth_gain,
-                                            birth_surprise=birth_surprise, fresh=np.arange(cells.n_cells) >= nv)
+                                            birth_surprise=birth_surprise, fresh=np.arange(cells.n_cells) >= nv,
+                                            explicit=np.r_[explicit, np.zeros(len(fkeys), bool)])
     if new_map.n_components > cmap.n_components:
         cmap, stats = _pad_components(cmap, stats, new_map.n_components)
     rows = np.arange(nv)

@@ -26,8 +26,12 @@ def halves():
     return tr.select(ids[:40]), tr.select(ids[40:])
 
 
+#: statistics only: no cell keeps its samples, so every visited cell runs stepwise EM (the tests of that path)
+STATS = {"fit": {"keep_samples": 0}}
+#: cells with at most 512 moving samples keep them (the tests of the kept samples)
+KEEP = {"fit": {"keep_samples": 512}}
 #: K fixed: an update keeps a visited cell's components (it cannot add one that a per-cell BIC choice removed)
-FIXED = {"fit": {"select": "fixed"}}
+FIXED = {"fit": {"select": "fixed", "keep_samples": 0}}
 
 
 @pytest.fixture(scope="module")
@@ -130,11 +134,11 @@ def test_a_visited_cell_gains_the_component_of_a_new_flow():
     cell gains a component near π (BIC prefers it by far), without births it keeps one."""
     rng = np.random.default_rng(0)
     first = _flow(rng, 400, 0.0)
-    start = bc.fit(first, key=jax.random.key(0), return_stats=True, progress=False, resolution=1.0)
+    start = bc.fit(first, key=jax.random.key(0), return_stats=True, progress=False, resolution=1.0, config=STATS)
     assert np.asarray(start.map.mask).sum(1).max() == 1
     a, b = _flow(rng, 200, 0.0), _flow(rng, 200, np.pi)
     batch = {k: np.concatenate([a[k], b[k]]) for k in a}
-    kw = dict(decay=1.0, key=jax.random.key(1))
+    kw = dict(decay=1.0, key=jax.random.key(1), config=STATS)
     born = update(start, batch, **kw)
     kept = update(start, batch, births=False, **kw)
     assert np.asarray(kept.map.mask).sum(1).max() == 1
@@ -153,11 +157,12 @@ def test_new_cells_are_born_whole_with_their_flows_and_statistics():
     both components at their headings and weights, its statistics are its data's E-step (responsibilities sum to
     the count), and the from-scratch fit (``births=False``) finds the same mixture."""
     rng = np.random.default_rng(1)
-    start = bc.fit(_flow(rng, 300, 0.0), key=jax.random.key(0), return_stats=True, progress=False, resolution=1.0)
+    start = bc.fit(_flow(rng, 300, 0.0), key=jax.random.key(0), return_stats=True, progress=False, resolution=1.0,
+                   config=STATS)
     a, b = _flow(rng, 300, 0.0), _flow(rng, 100, np.pi)
     batch = {k: np.concatenate([a[k], b[k]]) for k in a}
     batch["x"] = batch["x"] + 5.0  # 5 m east: no location of the map gathers it
-    kw = dict(decay=1.0, key=jax.random.key(1))
+    kw = dict(decay=1.0, key=jax.random.key(1), config=STATS)
     got = {births: update(start, batch, births=births, **kw) for births in (True, False)}
     for up in got.values():
         new = np.flatnonzero(np.asarray(up.map.centres)[:, 0] > 3.0)
@@ -283,9 +288,10 @@ def test_screened_births_still_find_a_new_flow_and_skip_a_known_one():
     """With the screen on, a batch with an opposite flow still gives the cell a second component; a batch of the
     flow the cell already has gives no birth run a chance to pass (the cell keeps one component)."""
     rng = np.random.default_rng(0)
-    start = bc.fit(_flow(rng, 400, 0.0), key=jax.random.key(0), return_stats=True, progress=False, resolution=1.0)
+    start = bc.fit(_flow(rng, 400, 0.0), key=jax.random.key(0), return_stats=True, progress=False, resolution=1.0,
+                   config=STATS)
     a, b = _flow(rng, 200, 0.0), _flow(rng, 200, np.pi)
-    kw = dict(decay=1.0, key=jax.random.key(1), birth_gain=0.0, skip_share=None)
+    kw = dict(decay=1.0, key=jax.random.key(1), birth_gain=0.0, skip_share=None, config=STATS)
     born = update(start, {k: np.concatenate([a[k], b[k]]) for k in a}, **kw)
     assert np.asarray(born.map.mask).sum(1).max() == 2
     same = update(start, _flow(rng, 400, 0.0), **kw)
@@ -297,3 +303,91 @@ def test_surprise_by_hand():
     from bayes_cliff.maps.update import surprise
 
     np.testing.assert_allclose(surprise([-10.0, -10.0], [-4.0, -2.0], [5.0, 5.0], [2, 2]), [0.8, -0.6])
+
+
+# ------------------------------------------------------------------------------------------------ kept samples
+def _union(*batches):
+    return {k: np.concatenate([b[k] for b in batches]) for k in batches[0]}
+
+
+def test_small_cells_keep_their_samples_and_are_fitted_on_all_of_them():
+    """Cells with at most ``keep_samples`` moving samples keep them: an update fits such a cell on its kept and
+    new samples together, so it gains the new flow at the weight of all its data, as a fit of the union does (one
+    component per flow, weights within 1e-3); once a cell has more than ``keep_samples`` it drops them and goes on
+    from its statistics."""
+    rng = np.random.default_rng(2)
+    first, second, third = _flow(rng, 300, 0.0), _flow(rng, 150, np.pi), _flow(rng, 150, np.pi)
+    start = bc.fit(first, key=jax.random.key(0), return_stats=True, progress=False, resolution=1.0, config=KEEP)
+    st = start.stats
+    assert st.exact.all() and np.all(st.n_kept == st.count)
+    c = 0
+    up = update(start, second, decay=1.0, key=jax.random.key(1), config=KEEP)
+    union = bc.fit(_union(first, second), key=jax.random.key(0), progress=False, resolution=1.0, config=KEEP)
+    assert up.stats.exact.all() and np.all(up.stats.n_kept == st.count + 150)
+    for m in (up.map, union):
+        live = np.asarray(m.mask)
+        assert np.all(live.sum(1) == 2)
+    w_up, w_un = (np.sort(np.asarray(m.weights)[np.asarray(m.mask)].reshape(-1, 2), 1) for m in (up.map, union))
+    np.testing.assert_allclose(w_up, w_un, atol=1e-3)
+    np.testing.assert_allclose(w_up, np.broadcast_to([1 / 3, 2 / 3], w_up.shape), atol=0.02)
+    np.testing.assert_allclose(up.stats.n.sum(1), up.stats.count, rtol=1e-4)
+    before = {tuple(r) for r in st.kept[c, : st.n_kept[c]].tolist()}
+    after = {tuple(r) for r in up.stats.kept[c, : up.stats.n_kept[c]].tolist()}
+    assert before < after and len(after) == len(before) + 150  # the old samples and the new ones
+    again = update(up, third, decay=1.0, key=jax.random.key(2), config=KEEP)  # 600 > 512: statistics only from now on
+    assert not again.stats.exact.any() and np.all(again.stats.count == 600)
+    w3 = np.sort(np.asarray(again.map.weights)[np.asarray(again.map.mask)].reshape(-1, 2), 1)
+    np.testing.assert_allclose(w3, np.broadcast_to([0.5, 0.5], w3.shape), atol=0.02)
+    np.testing.assert_allclose(again.stats.n.sum(1), again.stats.count, rtol=1e-4)
+
+
+def test_kept_decay_thins_the_kept_samples_reproducibly():
+    """With ``kept_decay`` d each kept sample of a cell survives with probability d (binomial counts, a subset of the
+    old samples, counts equal to the kept samples, statistics their E-step under the unchanged mixture); the same
+    key gives the same map, another key other survivors; by default (1) an update keeps them all."""
+    rng = np.random.default_rng(3)
+    start = bc.fit(_flow(rng, 300, 0.0), key=jax.random.key(0), return_stats=True, progress=False, resolution=1.0,
+                   config=KEEP)
+    far = _flow(rng, 50, 0.0)
+    far["x"] = far["x"] + 5.0  # visits none of the map's cells
+    up = update(start, far, decay=0.8, kept_decay=0.5, key=jax.random.key(4), config=KEEP)
+    old = np.asarray(start.map.centres)[:, 0] < 3.0
+    pos = np.flatnonzero(np.asarray(up.map.centres)[:, 0] < 3.0)
+    n0, n1 = start.stats.n_kept[old], up.stats.n_kept[pos]
+    assert np.all(np.abs(n1 - 0.5 * n0) < 4 * np.sqrt(0.25 * n0))  # binomial(n, 1/2)
+    assert np.any(n1 != n1[0]) or len(n1) == 1
+    np.testing.assert_array_equal(up.stats.count[pos], n1)
+    np.testing.assert_allclose(up.stats.n[pos].sum(1), n1, rtol=1e-4)
+    np.testing.assert_array_equal(np.asarray(up.map.means)[pos], np.asarray(start.map.means)[old])
+    for i, j in zip(np.flatnonzero(old), pos, strict=True):
+        before = {tuple(r) for r in start.stats.kept[i, : start.stats.n_kept[i]].tolist()}
+        assert {tuple(r) for r in up.stats.kept[j, : up.stats.n_kept[j]].tolist()} <= before
+    same = update(start, far, decay=0.8, kept_decay=0.5, key=jax.random.key(4), config=KEEP)
+    np.testing.assert_array_equal(same.stats.n_kept, up.stats.n_kept)
+    other = update(start, far, decay=0.8, kept_decay=0.5, key=jax.random.key(5), config=KEEP)
+    assert not np.array_equal(other.stats.n_kept, up.stats.n_kept)
+    every = update(start, far, decay=0.8, key=jax.random.key(4), config=KEEP)
+    np.testing.assert_array_equal(every.stats.n_kept[pos], n0)
+    np.testing.assert_array_equal(every.stats.count[pos], n0)  # kept samples are not decayed
+
+
+def test_kept_samples_round_trip_and_a_broken_file_is_refused(tmp_path):
+    """The kept samples travel in the NetCDF file (per cell, exactly); a file whose kept counts do not match its
+    samples is refused naming the file."""
+    import xarray as xr
+
+    rng = np.random.default_rng(4)
+    batch = _union(_flow(rng, 100, 0.0), {**_flow(rng, 700, 1.0), "x": rng.uniform(2.3, 2.7, 700)})
+    online = bc.fit(batch, key=jax.random.key(0), return_stats=True, progress=False, resolution=1.0, config=KEEP)
+    assert online.stats.exact.any() and not online.stats.exact.all()  # small cells keep, large ones do not
+    write(online, tmp_path / "m.nc")
+    back = read_online(tmp_path / "m.nc")
+    np.testing.assert_array_equal(back.stats.n_kept, online.stats.n_kept)
+    for c in np.flatnonzero(online.stats.exact):
+        np.testing.assert_array_equal(back.stats.kept[c, : back.stats.n_kept[c]],
+                                      online.stats.kept[c, : online.stats.n_kept[c]])
+    ds = xr.load_dataset(tmp_path / "m.nc", engine="h5netcdf")
+    ds["kept_count"] = ds["kept_count"] + 1
+    ds.to_netcdf(tmp_path / "broken.nc", engine="h5netcdf")
+    with pytest.raises(InputError, match=r"broken\.nc.*kept_count"):
+        read_online(tmp_path / "broken.nc")
