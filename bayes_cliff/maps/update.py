@@ -711,7 +711,6 @@ def _merge_cells(a: RaggedCells, b: RaggedCells) -> RaggedCells:
                       offsets=np.r_[0, np.cumsum(counts)].astype(np.int64), counts=counts.astype(np.int64))
 
 
-
 def _old_stats(stats: MapStats, visit, cells: RaggedCells) -> MapStats:
     """The visited cells' statistics before this batch (``stats`` counts already include it)."""
     return stats.take(visit)._replace(count=stats.count[visit] - cells.counts)
