@@ -3,9 +3,9 @@
 On the ATC validation split of docs/prediction-modes.md (the EM map of 80 % of the ``_train`` people, seed 0; the
 other 20 % ≥ 60 s predicted, nothing from ``_test``), every sample's deviation from its person's cloud centroid
 at each step is scaled by ``k_along`` along the direction from the start to the centroid and by ``k_across``
-across it. This is the cheapest way to widen a cloud (its centre stays where it is), so the ADE it costs for a
-given 90 % radius coverage bounds what any rollout with the same centre can reach. Not a predictor: a
-measurement, complete protocol, 20 samples.
+across it. The centre and the cloud's shape stay and only its spread grows, so the ADE this costs for a given
+90 % radius coverage is the scale of what a wider rollout with the same centre pays (a cloud reshaped otherwise
+may pay somewhat less). Not a predictor: a measurement, complete protocol, 20 samples.
 
     python -m analysis.spread_bound [--seed 1] [--out benchmarks/results/spread_bound.csv] [--figure F.png]
 """
