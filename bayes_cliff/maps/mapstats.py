@@ -22,6 +22,7 @@ from typing import NamedTuple
 import numpy as np
 
 from bayes_cliff.errors import SettingsError
+from bayes_cliff.maps.cells import _ranges
 from bayes_cliff.maps.cliffmap import CliffMap
 
 #: NetCDF variable names of the statistics (dims ``cell``, ``component``, ``var``, ``var2``)
@@ -56,7 +57,7 @@ class MapStats(NamedTuple):
         return int(self.n.shape[0])
 
     @property
-    def exact(self) -> np.ndarray:
+    def keeps(self) -> np.ndarray:
         """(C,) bool: the cells that keep their samples (an update fits them on all their samples)."""
         return np.zeros(self.n_cells, bool) if self.n_kept is None else np.asarray(self.n_kept) >= 0
 
@@ -71,9 +72,8 @@ class MapStats(NamedTuple):
         idx = np.asarray(index, np.int64).reshape(-1)
         st = self.with_kept()
         counts = np.maximum(np.asarray(st.n_kept)[idx], 0)
-        rows = np.repeat(np.arange(len(idx)), counts)
-        pos = np.arange(counts.sum()) - np.repeat(np.cumsum(counts) - counts, counts)
-        return np.asarray(st.kept, np.float32)[idx[rows], pos].reshape(-1, 2), counts
+        kept = np.asarray(st.kept, np.float32)
+        return kept.reshape(-1, 2)[_ranges(idx * kept.shape[1], counts)], counts
 
     def put_kept(self, index, values, counts) -> MapStats:
         """These statistics with cells ``index`` keeping ``values`` (flat, cell by cell, ``counts`` each; a count of
@@ -87,10 +87,7 @@ class MapStats(NamedTuple):
         kept[idx] = 0.0
         n_kept = np.asarray(st.n_kept, np.int64).copy()
         n_kept[idx] = counts
-        c = np.maximum(counts, 0)
-        rows = np.repeat(idx, c)
-        pos = np.arange(c.sum()) - np.repeat(np.cumsum(c) - c, c)
-        kept[rows, pos] = np.asarray(values, np.float32).reshape(-1, 2)
+        kept.reshape(-1, 2)[_ranges(idx * width, np.maximum(counts, 0))] = np.asarray(values, np.float32).reshape(-1, 2)
         return st._replace(kept=_trim(kept, n_kept), n_kept=n_kept)
 
     def take(self, index) -> MapStats:

@@ -598,24 +598,24 @@ def update(online: OnlineMap, trajectories, *, decay: float = DEFAULT_DECAY, key
     visit = np.unique(pos[in_map & (members.moving > 0)])
     fresh = ~in_map & (members.moving >= grid.min_count)
     # cells that keep their samples: the kept samples join the new ones, with no old statistics (all explicit)
-    exact = stats.exact
+    keeps = stats.keeps
     if kept_decay < 1:  # thinned: the statistics of the cells left alone are their kept samples' E-step again
-        stats = _kept_stats(stats, np.flatnonzero(exact & ~np.isin(np.arange(len(keys)), visit)), cmap, fset)
+        stats = _kept_stats(stats, np.flatnonzero(keeps & ~np.isin(np.arange(len(keys)), visit)), cmap, fset)
     vcells = _merge_cells(_kept_cells(stats, visit, cmap), _batch_cells(members, keys[visit], grid))
-    stats = _explicit(stats, visit[exact[visit]])
+    stats = _explicit(stats, visit[keeps[visit]])
     parts = [(keys, cmap, stats)]
     if births and (len(visit) or fresh.any()):
         parts = _update_with_fresh(members, keys, visit, vcells, fresh, cmap, stats, priors, fset, grid, key,
                                    max_iter=max_iter, tol=tol, birth_iter=birth_iter, birth_max_iter=birth_max_iter,
                                    skip_share=skip_share, birth_gain=birth_gain, birth_surprise=birth_surprise,
-                                   explicit=exact[visit])
+                                   explicit=keeps[visit])
     elif len(visit) or fresh.any():
         parts = _update_plain(members, keys, visit, vcells, fresh, cmap, stats, priors, fset, grid, key,
                               max_iter=max_iter, tol=tol, skip_share=skip_share, progress=progress)
     k = max(p[1].n_components for p in parts)
     parts = [(keys_, *_pad_components(m, st, k)) for keys_, m, st in parts]
     out = _assemble(parts, online.stats.updates + 1)
-    mine = np.flatnonzero(exact[visit])
+    mine = np.flatnonzero(keeps[visit])
     return _keep(out, grid, int(fset.keep_samples), keys[visit[mine]], vcells.take(mine), members.cell_keys[fresh],
                  _fresh_cells(members, fresh, grid) if fresh.any() else None)
 
@@ -623,17 +623,17 @@ def update(online: OnlineMap, trajectories, *, decay: float = DEFAULT_DECAY, key
 # ------------------------------------------------------------------------------------------------ kept samples
 def thin(stats: MapStats, decay: float, key) -> MapStats:
     """The forgetting factor on the kept samples (:class:`~.mapstats.MapStats` ``kept``): each survives with
-    probability ``decay`` (seeded by ``key``), and a cell that keeps samples counts exactly the ones it keeps."""
-    exact = stats.exact
-    if not exact.any():
+    probability ``decay`` (seeded by ``key``), and a cell that keeps samples counts exactly the ones it keeps (its
+    effective count already is that number when nothing is thinned, so ``decay`` 1 returns ``stats``)."""
+    keeps = stats.keeps
+    if not keeps.any() or decay >= 1:
         return stats
-    idx = np.flatnonzero(exact)
+    idx = np.flatnonzero(keeps)
     values, counts = stats.kept_values(idx)
-    if decay < 1:
-        rng = np.random.default_rng(np.asarray(jax.random.key_data(key)).ravel().tolist())
-        survive = rng.random(len(values)) < decay
-        cell = np.repeat(np.arange(len(idx)), counts)
-        values, counts = values[survive], np.bincount(cell[survive], minlength=len(idx))
+    rng = np.random.default_rng(np.asarray(jax.random.key_data(key)).ravel().tolist())
+    survive = rng.random(len(values)) < decay
+    cell = np.repeat(np.arange(len(idx)), counts)
+    values, counts = values[survive], np.bincount(cell[survive], minlength=len(idx))
     count = stats.count.copy()
     count[idx] = counts
     return stats.put_kept(idx, values, counts)._replace(count=count)
@@ -643,9 +643,9 @@ def _decayed(stats: MapStats, decay: float, kept_decay: float, key) -> MapStats:
     """The forgetting factors: the statistics of the cells that keep no samples times ``decay``, those of the cells
     that keep them times ``kept_decay``, and their kept samples thinned by it (:func:`thin`)."""
     out = stats.scaled(decay)
-    exact = stats.exact
-    if exact.any() and kept_decay != decay:
-        idx = np.flatnonzero(exact)
+    keeps = stats.keeps
+    if keeps.any() and kept_decay != decay:
+        idx = np.flatnonzero(keeps)
         part = stats.take(idx).scaled(kept_decay)
         out = _put_stats(out, idx, part)
         count, samples = out.count.copy(), out.samples.copy()
@@ -682,14 +682,14 @@ def _explicit(stats: MapStats, idx) -> MapStats:
     return stats._replace(n=n, s1=s1, s2=s2)
 
 
-def _keep(online: OnlineMap, grid, cap: int, keys_exact, cells_exact: RaggedCells, keys_fresh,
+def _keep(online: OnlineMap, grid, cap: int, keys_kept, cells_kept: RaggedCells, keys_fresh,
           cells_fresh) -> OnlineMap:
     """The updated map with the samples of the cells that keep them: the visited cells that kept theirs (their kept
-    and new samples, ``cells_exact`` at ``keys_exact``) and the cells new to the map (``cells_fresh``), each while it
+    and new samples, ``cells_kept`` at ``keys_kept``) and the cells new to the map (``cells_fresh``), each while it
     has at most ``cap`` (a cell with more keeps none from now on)."""
     have = map_keys(online.map, grid)
     stats = online.stats.with_kept()
-    for keys_, cells in ((keys_exact, cells_exact), (keys_fresh, cells_fresh)):
+    for keys_, cells in ((keys_kept, cells_kept), (keys_fresh, cells_fresh)):
         if cells is None or len(keys_) == 0:
             continue
         pos = np.searchsorted(have, keys_)

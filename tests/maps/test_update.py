@@ -319,11 +319,11 @@ def test_small_cells_keep_their_samples_and_are_fitted_on_all_of_them():
     first, second, third = _flow(rng, 300, 0.0), _flow(rng, 150, np.pi), _flow(rng, 150, np.pi)
     start = bc.fit(first, key=jax.random.key(0), return_stats=True, progress=False, resolution=1.0, config=KEEP)
     st = start.stats
-    assert st.exact.all() and np.all(st.n_kept == st.count)
+    assert st.keeps.all() and np.all(st.n_kept == st.count)
     c = 0
     up = update(start, second, decay=1.0, key=jax.random.key(1), config=KEEP)
     union = bc.fit(_union(first, second), key=jax.random.key(0), progress=False, resolution=1.0, config=KEEP)
-    assert up.stats.exact.all() and np.all(up.stats.n_kept == st.count + 150)
+    assert up.stats.keeps.all() and np.all(up.stats.n_kept == st.count + 150)
     for m in (up.map, union):
         live = np.asarray(m.mask)
         assert np.all(live.sum(1) == 2)
@@ -335,7 +335,7 @@ def test_small_cells_keep_their_samples_and_are_fitted_on_all_of_them():
     after = {tuple(r) for r in up.stats.kept[c, : up.stats.n_kept[c]].tolist()}
     assert before < after and len(after) == len(before) + 150  # the old samples and the new ones
     again = update(up, third, decay=1.0, key=jax.random.key(2), config=KEEP)  # 600 > 512: statistics only from now on
-    assert not again.stats.exact.any() and np.all(again.stats.count == 600)
+    assert not again.stats.keeps.any() and np.all(again.stats.count == 600)
     w3 = np.sort(np.asarray(again.map.weights)[np.asarray(again.map.mask)].reshape(-1, 2), 1)
     np.testing.assert_allclose(w3, np.broadcast_to([0.5, 0.5], w3.shape), atol=0.02)
     np.testing.assert_allclose(again.stats.n.sum(1), again.stats.count, rtol=1e-4)
@@ -379,11 +379,11 @@ def test_kept_samples_round_trip_and_a_broken_file_is_refused(tmp_path):
     rng = np.random.default_rng(4)
     batch = _union(_flow(rng, 100, 0.0), {**_flow(rng, 700, 1.0), "x": rng.uniform(2.3, 2.7, 700)})
     online = bc.fit(batch, key=jax.random.key(0), return_stats=True, progress=False, resolution=1.0, config=KEEP)
-    assert online.stats.exact.any() and not online.stats.exact.all()  # small cells keep, large ones do not
+    assert online.stats.keeps.any() and not online.stats.keeps.all()  # small cells keep, large ones do not
     write(online, tmp_path / "m.nc")
     back = read_online(tmp_path / "m.nc")
     np.testing.assert_array_equal(back.stats.n_kept, online.stats.n_kept)
-    for c in np.flatnonzero(online.stats.exact):
+    for c in np.flatnonzero(online.stats.keeps):
         np.testing.assert_array_equal(back.stats.kept[c, : back.stats.n_kept[c]],
                                       online.stats.kept[c, : online.stats.n_kept[c]])
     ds = xr.load_dataset(tmp_path / "m.nc", engine="h5netcdf")
